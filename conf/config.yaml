@@ -1,0 +1,30 @@
+# Default run: the paper's pipeline with a recipe that works (see README).
+defaults:
+  - _self_
+  - robot: unicycle
+  - excitation: hybrid_prbs
+  - predictor: elman
+  - identification: default
+  - controller: mlp
+  - trajectory: lemniscate
+  - experiment: null
+
+seed: 0
+dtype: float64          # float64 | float32
+threads: 1              # torch intra-op threads; tiny networks run fastest on one
+progress: true          # tqdm bar per training stage
+figures: true           # write figures/ (and add them to TensorBoard)
+validation_sequences: 1 # held-out excitation sequences for predictor.validation_*
+objective: tracking.mse # what train.py returns to a sweeper
+
+hydra:
+  run:
+    dir: outputs/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [hydra.run.dir, hydra.sweep.dir]

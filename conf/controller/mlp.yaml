@@ -1,0 +1,21 @@
+# MLP controller 8-11-2 (eq. 27-31), trained online through the frozen predictor.
+kind: neural
+model:
+  _target_: mobile_nn.models.mlp.MLPController
+  _partial_: true
+  name: mlp
+  hidden: 11
+  inputs: error            # error: body-frame errors (invariant) | paper: absolute poses
+  activation: bipolar
+  init_scale: 0.5
+epochs: 300                # one epoch = one pass over the reference from q(0)
+lr: 0.03
+optimizer: adam
+mode: batched              # batched | per_pattern (one SGD step per control step, the paper)
+schedule: cosine
+lr_final: 0.02
+keep_best: true            # keep the epoch with the lowest closed-loop tracking MSE
+updates_per_epoch: 10
+frame: exact               # exact | literal (eq. 42/48 as printed)
+jacobian: predictor        # predictor (the paper) | plant (ablation: true kinematics)
+train_periods: 1

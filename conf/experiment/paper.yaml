@@ -1,0 +1,20 @@
+# @package _global_
+# The paper's literal recipe: one 125-pattern excitation, per-pattern SGD at eta = 0.1
+# (1900 series-parallel + 3357 parallel epochs), per-step SGD for the controller over
+# 5329 epochs. Expected to fall short where the README says.
+defaults:
+  - override /identification: paper
+
+excitation:
+  n_sequences: 1
+predictor:
+  context_gain_max: null
+controller:
+  epochs: 5329
+  lr: 0.1
+  optimizer: sgd
+  mode: per_pattern
+  schedule: constant
+  lr_final: 1.0
+  keep_best: false
+  updates_per_epoch: 1

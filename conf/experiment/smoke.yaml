@@ -1,0 +1,14 @@
+# @package _global_
+# The whole pipeline with tiny epoch counts: seconds, for tests and quick checks.
+excitation:
+  n_sequences: 2
+  n_patterns: 40
+  batch: 4000
+identification:
+  series_parallel:
+    epochs: 5
+  parallel:
+    epochs: 2
+controller:
+  epochs: 3
+  train_periods: 0.3

@@ -1,0 +1,19 @@
+# The paper's recipe: per-pattern gradient descent, eta = 0.1, 1900 then 3357 epochs.
+series_parallel:
+  epochs: 1900
+  lr: 0.1
+  optimizer: sgd
+  mode: per_pattern
+  schedule: constant
+  lr_final: 1.0
+  keep_best: false
+  updates_per_epoch: 1
+parallel:
+  epochs: 3357
+  lr: 0.1
+  optimizer: sgd
+  mode: per_pattern
+  schedule: constant
+  lr_final: 1.0
+  keep_best: false
+  updates_per_epoch: 1

@@ -1,0 +1,164 @@
+"""Glue between a composed config and the library: validation, building, error reporting.
+
+The only module that touches OmegaConf/Hydra objects; the algorithms below it see plain
+dicts and built objects.
+"""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import sys
+from pathlib import Path
+from typing import Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+from .checkpoint import atomic_write_bytes
+from .errors import CheckpointError, ConfigError, Diverged
+from .optim import StageConfig
+
+__all__ = ["build_parts", "validate", "train_main", "report_errors", "group_options"]
+
+CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+
+
+def group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
+    """Config groups and their options, read from the conf/ tree."""
+    out = {}
+    for d in sorted(p for p in conf_dir.rglob("*") if p.is_dir()):
+        rel = d.relative_to(conf_dir).as_posix()
+        opts = sorted(f.stem for f in d.glob("*.yaml"))
+        if opts:
+            out[rel] = opts
+    return out
+
+
+def check_group_overrides(argv: list[str], conf_dir: Path = CONF_DIR) -> None:
+    """Reject ``group=option`` overrides naming an option that does not exist, in one line
+    (before Hydra prints its multi-line message)."""
+    groups = group_options(conf_dir)
+    for arg in argv:
+        if arg.startswith("-") or "=" not in arg:
+            continue
+        key, _, val = arg.partition("=")
+        key = key.lstrip("+~")
+        if key in groups and not key.startswith("hydra"):
+            for v in val.split(","):
+                v = v.strip()
+                if v and v != "null" and not v.startswith(("choice(", "range(", "glob(")) and v not in groups[key]:
+                    raise ConfigError(f"{key}={v!r} is not an option of config group '{key}'; "
+                                      f"choose one of: {', '.join(groups[key])}")
+
+
+def _require_positive(cfg: DictConfig, key: str, integer: bool = False, allow_zero: bool = False) -> None:
+    v = OmegaConf.select(cfg, key)
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
+        v >= 0 if allow_zero else v > 0)
+    if integer:
+        ok = ok and float(v).is_integer()
+    if not ok:
+        what = "a non-negative" if allow_zero else "a positive"
+        raise ConfigError(f"{key}={v!r}: must be {what} {'integer' if integer else 'finite number'}")
+
+
+def validate(cfg: DictConfig) -> None:
+    """Check every value the run depends on before any work starts; raise ConfigError
+    naming the full key, the value and what is allowed."""
+    from .pipeline import DTYPES
+
+    if not isinstance(cfg.get("seed"), int) or isinstance(cfg.get("seed"), bool) or cfg.seed < 0:
+        raise ConfigError(f"seed={cfg.get('seed')!r}: must be a non-negative integer")
+    if cfg.get("dtype") not in DTYPES:
+        raise ConfigError(f"dtype={cfg.get('dtype')!r}: must be one of {list(DTYPES)}")
+    _require_positive(cfg, "threads", integer=True)
+    _require_positive(cfg, "robot.L")
+    _require_positive(cfg, "robot.Ts")
+    _require_positive(cfg, "predictor.hidden", integer=True)
+    _require_positive(cfg, "controller.model.hidden", integer=True)
+    _require_positive(cfg, "controller.train_periods")
+    _require_positive(cfg, "excitation.n_patterns", integer=True)
+    _require_positive(cfg, "excitation.n_sequences", integer=True)
+    _require_positive(cfg, "validation_sequences", integer=True)
+    for stage in ("identification.series_parallel", "identification.parallel", "controller"):
+        d = OmegaConf.to_container(OmegaConf.select(cfg, stage), resolve=True)
+        _require_positive(cfg, f"{stage}.epochs", integer=True, allow_zero=True)
+        _require_positive(cfg, f"{stage}.lr")
+        try:
+            StageConfig(**{k: d[k] for k in StageConfig.__dataclass_fields__ if k in d})
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"{stage}.{e}") from None
+
+
+def build_parts(cfg: DictConfig):
+    """Instantiate robot, excitation, trajectory and the model factories."""
+    from hydra.utils import instantiate
+
+    from .pipeline import Parts
+
+    def build(key):
+        try:
+            return instantiate(OmegaConf.select(cfg, key), _convert_="all")
+        except Exception as e:  # InstantiationException wraps the constructor's own error
+            cause = e.__cause__ or e
+            raise ConfigError(f"{key}: {cause}") from None
+
+    parts = Parts(robot=build("robot"), excitation=build("excitation"), trajectory=build("trajectory"),
+                  make_predictor=build("predictor"), make_controller=build("controller.model"))
+    # build once to surface constructor errors (sizes, names) before any work starts
+    from .scaling import Scaling
+
+    box = parts.excitation.box or ((-1.0, -1.0, -3.2), (1.0, 1.0, 3.2))  # units only matter here
+    sc = Scaling.from_design(parts.excitation.u_range, box, parts.robot.Ts, parts.robot.L)
+    for key, factory in (("predictor", parts.make_predictor), ("controller.model", parts.make_controller)):
+        try:
+            factory(scaling=sc)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"{key}: {e}") from None
+    return parts
+
+
+def _cleanup_empty_run(out_dir: Path) -> None:
+    """Remove a run dir that holds nothing but what Hydra wrote before validation failed."""
+    if not out_dir.is_dir():
+        return
+    names = {p.name for p in out_dir.iterdir()}
+    if names <= {".hydra", "train.log", "evaluate.log", "compare.log"}:
+        shutil.rmtree(out_dir, ignore_errors=True)
+
+
+def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False) -> float:
+    """Run ``fn``; turn known errors into one line on stderr and a non-zero exit (or, in a
+    multirun job, an infinite objective so the sweep goes on)."""
+    full = os.environ.get("HYDRA_FULL_ERROR") == "1"
+    try:
+        return fn()
+    except ConfigError as e:
+        _cleanup_empty_run(out_dir)
+        if full:
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        if multirun:
+            return math.inf
+        sys.exit(2)
+    except (CheckpointError, Diverged) as e:
+        if full:
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        if multirun:
+            return math.inf
+        sys.exit(3)
+
+
+def train_main(cfg: DictConfig, out_dir: str | Path) -> float:
+    """What ``scripts/train.py`` runs: validate, build, train, return the objective."""
+    from .pipeline import run_training
+
+    out = Path(out_dir)
+    validate(cfg)
+    parts = build_parts(cfg)
+    atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    metrics = run_training(parts, plain, out)
+    obj = metrics.get(cfg.get("objective", "tracking.mse"), math.inf)
+    return float(obj) if metrics.get("status") == "ok" else math.inf

@@ -1,0 +1,92 @@
+"""Atomic writes and safe (weights-only) loading of checkpoints and result files."""
+from __future__ import annotations
+
+import io
+import json
+import os
+import pickle
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import CheckpointError
+
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+__all__ = ["atomic_write_bytes", "write_json", "save_checkpoint", "load_checkpoint", "save_npz"]
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write to a temp file in the same folder, fsync, then ``os.replace``: a reader (or a
+    crash) sees the old file or the new one, never half of one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file normal permissions
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=True) + "\n").encode())
+
+
+def save_npz(path, **arrays) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def save_checkpoint(path, model: torch.nn.Module, extra: dict | None = None) -> None:
+    """State dict plus plain-type metadata (``model.metadata()``), written atomically."""
+    payload = {"state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
+               "metadata": model.metadata() if hasattr(model, "metadata") else {}}
+    if extra:
+        payload.update(extra)
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path) -> dict:
+    """Load with ``weights_only=True``: tensors and plain types only, never code."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"refused to load {path}: not a weights-only checkpoint ({first})") from None
+    except Exception as e:  # truncated or foreign file
+        raise CheckpointError(f"cannot read checkpoint {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+    if not isinstance(payload, dict) or "state_dict" not in payload:
+        raise CheckpointError(f"{path} is not a mobile-nn checkpoint (no state_dict)")
+    return payload
+
+
+def load_into(model: torch.nn.Module, payload: dict, path="checkpoint") -> None:
+    """Copy a loaded state dict into ``model``, naming any shape or key mismatch."""
+    sd = payload["state_dict"]
+    own = model.state_dict()
+    missing = sorted(set(own) - set(sd))
+    unexpected = sorted(set(sd) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(f"{path} does not fit the model: missing {missing}, unexpected {unexpected}")
+    for k, v in sd.items():
+        if tuple(v.shape) != tuple(own[k].shape):
+            raise CheckpointError(f"{path} does not fit the model: {k} has shape {tuple(v.shape)} "
+                                  f"in the file but {tuple(own[k].shape)} in the config")
+    model.load_state_dict(sd)

@@ -1,0 +1,192 @@
+"""Closed-loop control and online training of the controller through a frozen model.
+
+At step k the controller maps its inputs z(k) to wheel speeds u(k); the frozen predictor
+gives q_m(k+1) = P(u(k), q(k)); the error q_r(k+1) - q_m(k+1) in the robot frame (eq. 37)
+is the loss of eq. 32, and autograd through the predictor supplies the Jacobian
+d q_m / d u of eq. 38-41. The control is then applied to the real robot.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from tqdm.auto import tqdm
+
+from .errors import Diverged
+from .identification import StageResult, pose_sq_error
+from .models.base import Controller, Predictor
+from .optim import StageConfig, lr_at, make_optimizer
+from .robot import Unicycle, robot_frame_error
+from .trajectories import Reference
+
+__all__ = ["Rollout", "closed_loop", "train_controller", "model_loss", "FRAMES", "JACOBIANS"]
+
+FRAMES = ("exact", "literal")
+JACOBIANS = ("predictor", "plant")
+
+
+@dataclass
+class Rollout:
+    """A closed-loop run: poses ``q`` (..., N+1, 3), applied ``u`` (..., N, 2) and the
+    previous control each step saw, ``u_prev`` (..., N, 2)."""
+
+    q: torch.Tensor
+    u: torch.Tensor
+    u_prev: torch.Tensor
+
+
+def _refs(ref: Reference, n: int):
+    qe = ref.q_ext
+    return qe[1:n + 1], qe[2:n + 2]
+
+
+@torch.no_grad()
+def closed_loop(controller: Controller, plant: Unicycle, ref: Reference, q0: torch.Tensor,
+                n_steps: int | None = None) -> Rollout:
+    """Drive ``plant`` from ``q0`` (..., 3) along ``ref`` with fixed controller weights."""
+    n = ref.n_steps if n_steps is None else n_steps
+    qr1, qr2 = _refs(ref, n)
+    q = q0
+    u_prev = q0.new_zeros(q0.shape[:-1] + (2,))  # the robot is at rest before k = 0
+    qs, us, ups = [q], [], []
+    for k in range(n):
+        u = controller(controller.features(q, qr1[k], qr2[k], u_prev))
+        ups.append(u_prev)
+        q = plant.step(q, u)
+        qs.append(q)
+        us.append(u)
+        u_prev = u
+    return Rollout(torch.stack(qs, -2), torch.stack(us, -2), torch.stack(ups, -2))
+
+
+def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> torch.Tensor:
+    """Eq. 32 per step: 0.5 |e|^2 with e the robot-frame error of eq. 37.
+
+    ``exact``: the true gradient of eq. 32 (the rotation is orthogonal, so the loss is the
+    same in either frame). ``literal``: eq. 42/48 as printed, where the robot-frame ex, ey
+    multiply the world-frame output weights; implemented as a surrogate whose gradient
+    with respect to q_m is -e_robot.
+    """
+    e = robot_frame_error(q_ref, q_m)
+    if frame == "exact":
+        return 0.5 * (e ** 2).sum(-1)
+    return -(e.detach() * q_m).sum(-1) + (0.5 * (e ** 2).sum(-1)).detach()
+
+
+def _predict(predictor, plant, jacobian, u, q, state):
+    if jacobian == "plant":
+        return plant.step(q, u)
+    return predictor.step(u, q, state)[0]
+
+
+def train_controller(controller: Controller, predictor: Predictor | None, plant: Unicycle,
+                     ref: Reference, q0: torch.Tensor, cfg: StageConfig, frame: str = "exact",
+                     jacobian: str = "predictor",
+                     log: Callable[[str, float, int], None] | None = None,
+                     progress: bool = True, stage: str = "controller") -> StageResult:
+    """Train ``controller`` online through the frozen ``predictor`` (or, as an ablation,
+    through the differentiable plant itself with ``jacobian='plant'``).
+
+    The monitored MSE of an epoch is the closed-loop tracking MSE on the plant the robot
+    actually drove during that epoch; ``keep_best`` keeps the weights of the best one.
+    Returns the history; ``res.model_mse`` holds eq. 32's MSE (reference vs prediction).
+    """
+    if frame not in FRAMES:
+        raise ValueError(f"controller.frame must be one of {FRAMES}, got {frame!r}")
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")
+    if jacobian == "predictor" and predictor is None:
+        raise ValueError("controller training through the predictor needs a predictor")
+    frozen = [] if predictor is None else list(predictor.parameters())
+    for p in frozen:
+        p.requires_grad_(False)
+    params = list(controller.parameters())
+    opt = make_optimizer(params, cfg)
+    res = StageResult()
+    res.model_history = []
+    best_state = None
+    n = ref.n_steps
+    qr1, qr2 = _refs(ref, n)
+    bar = tqdm(range(cfg.epochs), desc=f"controller/{stage}", disable=not progress, leave=False,
+               dynamic_ncols=True)
+    for ep in bar:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(cfg, ep)
+        if cfg.mode == "batched":
+            ro = closed_loop(controller, plant, ref, q0, n)
+            mse = float(pose_sq_error(qr1, ro.q[..., 1:, :]).mean())
+            state = None
+            if jacobian == "predictor":
+                _, (_, *state) = predictor.record_states(ro.u, ro.q)
+            chunks = torch.arange(n).tensor_split(cfg.updates_per_epoch)
+            model_sq = 0.0
+            for idx in chunks:
+                q_k = ro.q[..., idx, :]
+                u = controller(controller.features(q_k, qr1[idx], qr2[idx], ro.u_prev[..., idx, :]))
+                st = None if state is None else tuple(s[..., idx, :] for s in state)
+                q_m = _predict(predictor, plant, jacobian, u, q_k, st)
+                per_step = model_loss(qr1[idx], q_m, frame)
+                loss = per_step.mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                _check(loss, params, stage, ep)
+                opt.step()
+                model_sq += float(pose_sq_error(qr1[idx], q_m.detach()).sum())
+            model_mse = model_sq / (n * max(1, ro.q[..., 0, 0].numel()))
+        else:
+            mse, model_mse = _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n,
+                                           opt, frame, params, stage, ep)
+        if not torch.isfinite(torch.tensor(mse)):
+            raise Diverged(stage, ep, f"tracking MSE became {mse}")
+        res.history.append(mse)
+        res.model_history.append(model_mse)
+        if mse < res.best_mse:
+            res.best_mse, res.best_epoch = mse, ep
+            if cfg.keep_best:
+                best_state = copy.deepcopy(controller.state_dict())
+        if log is not None:
+            log("controller/tracking_mse", mse, ep)
+            log("controller/model_mse", model_mse, ep)
+        bar.set_postfix(mse=f"{mse:.2e}", refresh=False)
+    bar.close()
+    if cfg.keep_best and best_state is not None:
+        controller.load_state_dict(best_state)
+    return res
+
+
+def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, frame, params,
+                  stage, ep):
+    """The paper's rule: a gradient step after every control step, then the plant moves."""
+    q = q0
+    u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
+    state = None if predictor is None else predictor.initial_state(q0.shape[:-1])
+    sq, msq = 0.0, 0.0
+    for k in range(n):
+        u = controller(controller.features(q, qr1[k], qr2[k], u_prev))
+        if jacobian == "plant":
+            q_m = plant.step(q, u)
+        else:
+            q_m, state = predictor.step(u, q, state)
+            state = tuple(s.detach() for s in state)
+        loss = model_loss(qr1[k], q_m, frame).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        _check(loss, params, stage, ep)
+        opt.step()
+        u = u.detach()
+        with torch.no_grad():
+            q = plant.step(q, u)
+            sq += float(pose_sq_error(qr1[k], q).mean())
+            msq += float(pose_sq_error(qr1[k], q_m.detach()).mean())
+        u_prev = u
+    return sq / n, msq / n
+
+
+def _check(loss, params, stage, ep):
+    if not torch.isfinite(loss):
+        raise Diverged(stage, ep, f"non-finite loss {float(loss)}")
+    for p in params:
+        if p.grad is not None and not torch.isfinite(p.grad).all():
+            raise Diverged(stage, ep, "non-finite gradient")

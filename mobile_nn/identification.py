@@ -1,0 +1,146 @@
+"""Offline identification of a predictor: series-parallel, then parallel (paper 3.1, 4).
+
+Series-parallel: the measured pose q(k) is the pose input, as when the predictor runs
+beside the real robot. Parallel: the model's own previous output is fed back, a free run
+over the whole sequence. Both minimise eq. 14 with gradients truncated at the recurrent
+state (and, in parallel, at the fed-back pose), as the paper's eq. 15-26 do.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from tqdm.auto import tqdm
+
+from .errors import Diverged
+from .models.base import Predictor
+from .optim import StageConfig, lr_at, make_optimizer
+from .robot import wrap_angle
+from .signals import ExcitationData
+
+__all__ = ["pose_sq_error", "predictor_mse", "train_predictor", "StageResult"]
+
+
+def pose_sq_error(q_ref: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """(x_r - x)^2 + (y_r - y)^2 + wrap(theta_r - theta)^2 per sample (...,)."""
+    d = q_ref - q
+    return d[..., 0] ** 2 + d[..., 1] ** 2 + wrap_angle(d[..., 2]) ** 2
+
+
+@torch.no_grad()
+def predictor_mse(predictor: Predictor, data: ExcitationData, parallel: bool) -> float:
+    """Mean over all patterns of the summed squared pose error (m^2 + rad^2)."""
+    pred, _ = predictor.record_states(data.u, data.q, q0=data.q[..., 0, :], parallel=parallel)
+    return float(pose_sq_error(data.q[..., 1:, :], pred).mean())
+
+
+@dataclass
+class StageResult:
+    """History of a stage: per-epoch MSE of the weights at the start of that epoch."""
+
+    history: list[float] = field(default_factory=list)
+    best_epoch: int = -1
+    best_mse: float = float("inf")
+    final_mse: float = float("nan")
+
+
+def _scaled_loss(predictor: Predictor, q_true, q_pred):
+    # network units (error / largest one-step increment): x, y and theta equally weighted
+    e = (q_true - q_pred) / predictor.d_scale
+    e = torch.cat((e[..., :2], wrap_angle(q_true[..., 2:] - q_pred[..., 2:]) / predictor.d_scale[2]), -1)
+    return 0.5 * (e ** 2).sum(-1)
+
+
+def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig, parallel: bool,
+                    stage: str, log: Callable[[str, float, int], None] | None = None,
+                    progress: bool = True) -> StageResult:
+    """Train ``predictor`` in place for one stage and return its MSE history.
+
+    Args:
+        predictor: the model; its parameters are updated.
+        data: identification sequences.
+        cfg: the stage's optimiser settings.
+        parallel: False for series-parallel, True for parallel.
+        stage: name used in the progress bar, logs and error messages.
+        log: called as ``log(tag, value, epoch)`` once per epoch.
+    """
+    res = StageResult()
+    if cfg.epochs == 0:
+        res.final_mse = predictor_mse(predictor, data, parallel)
+        return res
+    params = [p for p in predictor.parameters() if p.requires_grad]
+    opt = make_optimizer(params, cfg)
+    best_state = None
+    q_target = data.q[..., 1:, :]
+    bar = tqdm(range(cfg.epochs), desc=f"predictor/{stage}", disable=not progress, leave=False,
+               dynamic_ncols=True)
+    for ep in bar:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(cfg, ep)
+        if cfg.mode == "batched":
+            pred, (q_in, *state) = predictor.record_states(data.u, data.q, q0=data.q[..., 0, :],
+                                                          parallel=parallel)
+            mse = float(pose_sq_error(q_target, pred).mean())
+            T = data.u.shape[-2]
+            chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
+            for idx in chunks:
+                q_hat, _ = predictor.step(data.u[..., idx, :], q_in[..., idx, :],
+                                          tuple(s[..., idx, :] for s in state))
+                loss = _scaled_loss(predictor, q_target[..., idx, :], q_hat).mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                _check_finite(loss, params, stage, ep)
+                opt.step()
+        else:
+            mse = _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep)
+        if not torch.isfinite(torch.tensor(mse)):
+            raise Diverged(stage, ep, f"MSE became {mse}")
+        res.history.append(mse)
+        if mse < res.best_mse:
+            res.best_mse, res.best_epoch = mse, ep
+            if cfg.keep_best:
+                best_state = copy.deepcopy(predictor.state_dict())
+        if log is not None:
+            log(f"predictor/{stage}_mse", mse, ep)
+        bar.set_postfix(mse=f"{mse:.2e}", refresh=False)
+    bar.close()
+    final = predictor_mse(predictor, data, parallel)
+    if cfg.keep_best and best_state is not None and final > res.best_mse:
+        predictor.load_state_dict(best_state)
+        final = predictor_mse(predictor, data, parallel)
+    res.final_mse = final
+    return res
+
+
+def _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep) -> float:
+    """The paper's rule: one gradient step after every pattern, state carried forward."""
+    S, T = data.u.shape[0], data.u.shape[-2]
+    sq = 0.0
+    for s in range(S):
+        u, q = data.u[s], data.q[s]
+        state = predictor.initial_state(())
+        q_in = q[0]
+        for k in range(T):
+            if not parallel:
+                q_in = q[k]
+            q_hat, new_state = predictor.step(u[k], q_in, state)
+            loss = _scaled_loss(predictor, q[k + 1], q_hat)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            _check_finite(loss, params, stage, ep)
+            opt.step()
+            with torch.no_grad():
+                sq += float(pose_sq_error(q[k + 1], q_hat))
+            state = tuple(x.detach() for x in new_state)
+            q_in = q_hat.detach()
+    return sq / (S * T)
+
+
+def _check_finite(loss, params, stage, ep):
+    if not torch.isfinite(loss):
+        raise Diverged(stage, ep, f"non-finite loss {float(loss)}")
+    for p in params:
+        if p.grad is not None and not torch.isfinite(p.grad).all():
+            raise Diverged(stage, ep, "non-finite gradient")

@@ -1,0 +1,90 @@
+"""The feedforward kinematics neural controller of eq. 27-31 (figure 4): an MLP 8-11-2."""
+from __future__ import annotations
+
+import torch
+
+from ..scaling import Scaling
+from .base import Controller, get_activation, uniform_
+from .elman import pose_features
+
+__all__ = ["MLPController", "INPUTS"]
+
+#: The 8 inputs each choice feeds the controller.
+INPUTS = {
+    # Invariant to where the robot is and which way it faces, so one controller can serve
+    # any trajectory: the body-frame error to the next reference pose, the body-frame
+    # reference increment after it (the feedforward), and the previous control.
+    "error": ("ex(k+1)", "ey(k+1)", "etheta(k+1)", "dxr(k+2)", "dyr(k+2)", "dthetar(k+2)",
+              "VR(k-1)", "VL(k-1)"),
+    # Absolute quantities: the next reference pose, the current pose, the previous control.
+    "paper": ("xr(k+1)", "yr(k+1)", "thetar(k+1)", "x(k)", "y(k)", "theta(k)", "VR(k-1)", "VL(k-1)"),
+}
+
+
+class MLPController(Controller):
+    """netc = Vcont z - Vbc (bias input -1), hc = H(netc) bipolar, uff = Wcont hc - Wbc linear.
+
+    The outputs uff1, uff2 are the wheel speeds VR, VL in scaled units; ``forward``
+    returns them in m/s.
+
+    Args:
+        scaling: unit conversions shared with the predictor.
+        hidden: hidden units (paper: 11).
+        inputs: which 8 inputs, a key of :data:`INPUTS`.
+        activation: hidden activation (paper: bipolar sigmoid, eq. 29).
+        init_scale: weights start ~ U(-init_scale, init_scale).
+        generator: RNG for the initial weights.
+    """
+
+    def __init__(self, scaling: Scaling, hidden: int = 11, inputs: str = "error",
+                 activation: str = "bipolar", init_scale: float = 0.5,
+                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
+                 name: str = "mlp"):
+        super().__init__()
+        if int(hidden) < 1:
+            raise ValueError(f"controller.model.hidden must be >= 1, got {hidden!r}")
+        if inputs not in INPUTS:
+            raise ValueError(f"controller.model.inputs must be one of {list(INPUTS)}, got {inputs!r}")
+        gen = generator if generator is not None else torch.Generator().manual_seed(0)
+        H = int(hidden)
+        self.n_inputs = len(INPUTS[inputs])
+        self.scaling, self.hidden, self.inputs_kind, self.act_name = scaling, H, inputs, activation
+        self.name = name
+        self.act = get_activation(activation)
+        self.V = uniform_((H, self.n_inputs), gen, init_scale, dtype)
+        self.Vb = uniform_((H,), gen, init_scale, dtype)
+        self.W = uniform_((2, H), gen, init_scale, dtype)
+        self.Wb = uniform_((2,), gen, init_scale, dtype)
+        self.register_buffer("u_centre", torch.tensor(scaling.u_centre, dtype=dtype))
+        self.register_buffer("u_scale", torch.tensor(scaling.u_scale, dtype=dtype))
+        self.register_buffer("d_scale", torch.tensor(list(scaling.d_scale), dtype=dtype))
+        self.register_buffer("d_scale2", torch.tensor(list(scaling.d_scale) * 2, dtype=dtype))
+        self.register_buffer("q_centre", torch.tensor(list(scaling.q_centre), dtype=dtype))
+        self.register_buffer("q_scale", torch.tensor(list(scaling.q_scale), dtype=dtype))
+
+    def features(self, q, q_ref1, q_ref2, u_prev):
+        un = (u_prev - self.u_centre) / self.u_scale
+        if self.inputs_kind == "paper":
+            qc, qs = self.q_centre, self.q_scale
+            return torch.cat((pose_features(q_ref1, qc, qs, "pose"), pose_features(q, qc, qs, "pose"), un),
+                             dim=-1)
+        # body-frame error to q_r(k+1) and body-frame reference increment q_r(k+2) - q_r(k+1),
+        # with one cos/sin of the heading (this runs every control step: few ops matter)
+        th = q[..., 2:3]
+        c, s = torch.cos(th), torch.sin(th)
+        d = torch.cat((q_ref1 - q, q_ref2 - q_ref1), dim=-1)
+        x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
+        t1 = t[..., :1]
+        t = torch.cat((torch.atan2(torch.sin(t1), torch.cos(t1)), t[..., 1:]), dim=-1)
+        e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
+        return torch.cat((e / self.d_scale2, un), dim=-1)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        hc = self.act(z @ self.V.mT - self.Vb)
+        uff = hc @ self.W.mT - self.Wb
+        return self.u_centre + self.u_scale * uff
+
+    def metadata(self):
+        return {"kind": "mlp", "name": self.name, "hidden": self.hidden, "n_inputs": self.n_inputs,
+                "inputs": self.inputs_kind, "activation": self.act_name,
+                "scaling": self.scaling.as_dict()}

@@ -1,0 +1,71 @@
+"""Training-stage settings shared by the identification and controller trainers."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["StageConfig", "make_optimizer", "lr_at"]
+
+OPTIMIZERS = ("adam", "sgd")
+SCHEDULES = ("constant", "cosine")
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One training stage.
+
+    Args:
+        epochs: passes over the data (identification) or the reference (controller).
+        lr: learning rate (the paper's eta).
+        optimizer: ``adam`` or ``sgd`` (plain gradient descent, the paper's rule).
+        mode: ``batched``: one update per epoch from the loss of every pattern at once
+            (recurrent state recorded in a no-gradient pass and treated as an input, as
+            eq. 15-26 do); ``per_pattern``: one update per pattern / per control step, the
+            paper's online rule.
+        schedule: ``constant`` or ``cosine`` decay of lr to ``lr * lr_final``.
+        lr_final: final learning-rate factor of the cosine schedule.
+        keep_best: restore the weights of the epoch with the lowest monitored MSE.
+        updates_per_epoch: with ``batched``, split the patterns into this many
+            consecutive chunks, one update each.
+    """
+
+    epochs: int = 100
+    lr: float = 0.01
+    optimizer: str = "adam"
+    mode: str = "batched"
+    schedule: str = "constant"
+    lr_final: float = 0.1
+    keep_best: bool = True
+    updates_per_epoch: int = 1
+
+    def __post_init__(self):
+        if not (isinstance(self.epochs, int) and self.epochs >= 0):
+            raise ValueError(f"epochs must be a non-negative integer, got {self.epochs!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.mode not in ("batched", "per_pattern"):
+            raise ValueError(f"mode must be 'batched' or 'per_pattern', got {self.mode!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if not (math.isfinite(self.lr_final) and 0 < self.lr_final <= 1):
+            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final!r}")
+        if not (isinstance(self.updates_per_epoch, int) and self.updates_per_epoch >= 1):
+            raise ValueError(f"updates_per_epoch must be an integer >= 1, got {self.updates_per_epoch!r}")
+
+
+def make_optimizer(params, cfg: StageConfig) -> torch.optim.Optimizer:
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(params, lr=cfg.lr)
+    return torch.optim.SGD(params, lr=cfg.lr)
+
+
+def lr_at(cfg: StageConfig, epoch: int) -> float:
+    """Learning rate for 0-based ``epoch``."""
+    if cfg.schedule == "constant" or cfg.epochs <= 1:
+        return cfg.lr
+    f = cfg.lr_final
+    return cfg.lr * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * epoch / (cfg.epochs - 1))))

@@ -1,0 +1,197 @@
+"""A training run as a whole: identification, controller training, evaluation, outputs.
+
+Knows files, knows no Hydra: the entry point hands it built parts, a plain config dict
+and the run's output directory.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .checkpoint import save_checkpoint, save_npz, write_json
+from .control import closed_loop, train_controller
+from .identification import pose_sq_error, predictor_mse, train_predictor
+from .metrics import tracking_metrics
+from .models.base import Controller, Predictor
+from .optim import StageConfig
+from .robot import Unicycle
+from .scaling import Scaling
+from .signals import HybridPRBS
+from .tb import Logger, flat_hparams
+from .trajectories import Trajectory
+
+__all__ = ["Parts", "run_training", "seed_generators", "DTYPES", "PAPER"]
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+#: The paper's reported figures (section 4).
+PAPER = {"predictor.series_parallel_mse": 5e-4, "predictor.parallel_mse": 7.3e-6,
+         "controller.train_mse": 3.1e-3}
+
+
+@dataclass
+class Parts:
+    """Objects a run is built from (the entry point instantiates them from the config)."""
+
+    robot: Unicycle
+    excitation: HybridPRBS
+    trajectory: Trajectory
+    make_predictor: Callable[..., Predictor]
+    make_controller: Callable[..., Controller]
+
+
+def seed_generators(seed: int, n: int) -> list[torch.Generator]:
+    """Independent torch generators for each random part of a run (excitation,
+    validation data, predictor init, controller init), so changing one part's draws
+    never shifts another's."""
+    children = np.random.SeedSequence(int(seed)).spawn(n)
+    return [torch.Generator().manual_seed(int(c.generate_state(1, dtype=np.uint64)[0] >> 1))
+            for c in children]
+
+
+def stage_config(d: dict) -> StageConfig:
+    keys = StageConfig.__dataclass_fields__.keys()
+    return StageConfig(**{k: d[k] for k in keys if k in d})
+
+
+def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
+    """Run identification and controller training, evaluate, write every output.
+
+    Returns the metrics dict (also written to ``out_dir/metrics.json``).
+    """
+    out = Path(out_dir)
+    t_start = time.perf_counter()
+    torch.set_num_threads(int(cfg.get("threads", 1)))
+    dtype = DTYPES[cfg.get("dtype", "float64")]
+    progress = bool(cfg.get("progress", True))
+    g_exc, g_val, g_pred, g_ctrl = seed_generators(cfg["seed"], 4)
+    robot = parts.robot
+    ident = cfg["identification"]
+    ccfg = cfg["controller"]
+    logger = Logger(out / "tb")
+    timing = {}
+    metrics: dict = {"seed": int(cfg["seed"]), "status": "ok"}
+    try:
+        # ---------------------------------------------------------------- identification
+        t = time.perf_counter()
+        data = parts.excitation.generate(robot, g_exc, dtype=dtype)
+        val = parts.excitation.generate(robot, g_val, n_sequences=int(cfg.get("validation_sequences", 1)),
+                                        dtype=dtype)
+        timing["excitation"] = time.perf_counter() - t
+        scaling = Scaling.from_design(parts.excitation.u_range, parts.excitation.box, robot.Ts, robot.L,
+                                      q_data=data.q)
+        predictor = parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
+        t = time.perf_counter()
+        sp = train_predictor(predictor, data, stage_config(ident["series_parallel"]), parallel=False,
+                             stage="series_parallel", log=logger.scalar, progress=progress)
+        timing["series_parallel"] = time.perf_counter() - t
+        metrics["predictor.series_parallel_mse_stage1"] = sp.final_mse
+        t = time.perf_counter()
+        par = train_predictor(predictor, data, stage_config(ident["parallel"]), parallel=True,
+                              stage="parallel", log=logger.scalar, progress=progress)
+        timing["parallel"] = time.perf_counter() - t
+        metrics.update({
+            "predictor.series_parallel_mse": predictor_mse(predictor, data, parallel=False),
+            "predictor.parallel_mse": predictor_mse(predictor, data, parallel=True),
+            "predictor.validation_series_parallel_mse": predictor_mse(predictor, val, parallel=False),
+            "predictor.validation_parallel_mse": predictor_mse(predictor, val, parallel=True),
+            "predictor.n_patterns": data.n_patterns,
+            "predictor.excitation_trials": data.trials,
+        })
+        if hasattr(predictor, "context_gain"):
+            metrics["predictor.context_gain_max"] = float(predictor.context_gain().max())
+
+        # ---------------------------------------------------------------- controller
+        traj = parts.trajectory
+        n_steps = int(round(float(ccfg.get("train_periods", 1)) * traj.period / robot.Ts))
+        ref = traj.reference(n_steps, robot.Ts, dtype=dtype)
+        q0 = torch.tensor(traj.start_pose(), dtype=dtype)
+        controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
+        before = {k: v.clone() for k, v in predictor.state_dict().items()}
+        t = time.perf_counter()
+        ctrl = train_controller(controller, predictor, robot, ref, q0, stage_config(ccfg),
+                                frame=ccfg.get("frame", "exact"), jacobian=ccfg.get("jacobian", "predictor"),
+                                log=logger.scalar, progress=progress)
+        timing["controller"] = time.perf_counter() - t
+        frozen_ok = all(torch.equal(before[k], v) for k, v in predictor.state_dict().items())
+        if not frozen_ok:
+            raise RuntimeError("the predictor changed during controller training; it must stay frozen")
+
+        # ---------------------------------------------------------------- evaluation
+        t = time.perf_counter()
+        ro = closed_loop(controller, robot, ref, q0)
+        q_m, _ = predictor.record_states(ro.u, ro.q)
+        metrics["controller.train_mse"] = float(pose_sq_error(ref.q[1:], q_m).mean())
+        metrics["controller.best_epoch"] = ctrl.best_epoch
+        metrics["controller.epochs"] = len(ctrl.history)
+        tm = tracking_metrics(ref.q, ro.q[...], ro.u, period_steps=ref.period_steps)
+        finite = tm.pop("finite", True)
+        metrics.update({f"tracking.{k}": v for k, v in tm.items()})
+        if not finite:
+            metrics["status"] = "diverged"
+        timing["evaluation"] = time.perf_counter() - t
+
+        # ---------------------------------------------------------------- outputs
+        save_checkpoint(out / "predictor.pt", predictor)
+        save_checkpoint(out / "controller.pt", controller)
+        save_npz(out / "rollout.npz", t=ref.t.numpy(), q=ro.q.numpy(), q_ref=ref.q.numpy(),
+                 u=ro.u.numpy(), u_cmd=ro.u.numpy(), q_measured=ro.q.numpy(), Ts=robot.Ts, L=robot.L)
+        if cfg.get("figures", True):
+            t = time.perf_counter()
+            _figures(out, logger, robot, data, predictor, sp, par, ctrl, ref, ro)
+            timing["figures"] = time.perf_counter() - t
+    finally:
+        timing["total"] = time.perf_counter() - t_start
+        metrics.update({f"timing_s.{k}": v for k, v in timing.items()})
+        if "tracking.mse" in metrics:
+            for k, v in metrics.items():
+                if k.startswith(("tracking.", "predictor.", "controller.")) and isinstance(v, float):
+                    logger.scalar(k.replace(".", "/", 1), v, 0)
+            logger.hparams(flat_hparams(_hparam_view(cfg)),
+                           {k.replace(".", "/", 1): v for k, v in metrics.items()
+                            if k.startswith(("tracking.", "predictor.", "controller."))})
+        logger.close()
+    write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def _hparam_view(cfg: dict) -> dict:
+    keep = ("seed", "predictor", "controller", "identification", "excitation", "trajectory", "robot")
+    return {k: cfg[k] for k in keep if k in cfg}
+
+
+def _figures(out, logger, robot, data, predictor, sp, par, ctrl, ref, ro):
+    from . import plotting as P
+
+    fig_dir = out / "figures"
+    Ts, L = robot.Ts, robot.L
+    u0, q0 = data.u[0], data.q[0]
+    sp_pred, _ = predictor.record_states(u0, q0)
+    par_pred, _ = predictor.record_states(u0, None, q0=q0[0], parallel=True)
+    figs = {
+        "fig05_excitation": P.excitation_figure(u0.numpy(), Ts, L),
+        "fig06_predictor_series_parallel": P.predictor_figure(
+            q0.numpy(), sp_pred.numpy(), Ts, "Fig. 6: predictor (series-parallel) vs robot"),
+        "fig07_mse": P.mse_figure({"series-parallel": sp.history, "parallel": par.history,
+                                   "controller (tracking)": ctrl.history},
+                                  {"series-parallel": PAPER["predictor.series_parallel_mse"],
+                                   "parallel": PAPER["predictor.parallel_mse"],
+                                   "controller (tracking)": PAPER["controller.train_mse"]}),
+        "fig08_predictor_parallel": P.predictor_figure(
+            q0.numpy(), par_pred.numpy(), Ts, "Fig. 8: predictor (parallel, free run) vs robot"),
+        "fig09_tracking": P.tracking_figure(ref.q.numpy(), ro.q.numpy(), Ts),
+        "fig10_controls": P.controls_figure(ro.u.numpy(), Ts, L),
+        "fig11_errors": P.errors_figure(ref.q.numpy(), ro.q.numpy(), Ts),
+    }
+    import matplotlib.pyplot as plt
+
+    for name, fig in figs.items():
+        P.save_figure(fig, fig_dir / f"{name}.png")
+        logger.figure(f"figures/{name}", fig)
+        plt.close(fig)

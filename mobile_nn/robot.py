@@ -1,0 +1,109 @@
+"""Differential-drive (unicycle) kinematics of the paper, eq. 2-9.
+
+Poses are ``q = (x, y, theta)`` in the last dimension and wheel speeds are
+``u = (V_R, V_L)``; every function broadcasts over leading dimensions, so a batch of
+robots (or a population of seeds) is just a shape.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["Unicycle", "wheels_to_body", "body_to_wheels", "accessibility_matrix",
+           "nonholonomic_residual", "wrap_angle", "robot_frame_error"]
+
+
+def wheels_to_body(u: torch.Tensor, L: float) -> torch.Tensor:
+    """Eq. 2-3: wheel speeds (..., 2) -> (linear v, angular omega) (..., 2)."""
+    vr, vl = u[..., 0], u[..., 1]
+    return torch.stack(((vr + vl) / 2.0, (vr - vl) / L), dim=-1)
+
+
+def body_to_wheels(vw: torch.Tensor, L: float) -> torch.Tensor:
+    """Inverse of eq. 2-3: (v, omega) (..., 2) -> (V_R, V_L) (..., 2)."""
+    v, w = vw[..., 0], vw[..., 1]
+    return torch.stack((v + 0.5 * L * w, v - 0.5 * L * w), dim=-1)
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Wrap to (-pi, pi]; differentiable almost everywhere (atan2 of sin, cos)."""
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
+def robot_frame_error(q_ref: torch.Tensor, q: torch.Tensor, wrap: bool = True) -> torch.Tensor:
+    """Eq. 37: the error q_ref - q rotated into the body frame of pose ``q``.
+
+    The rotation is orthogonal, so the squared norm of the position part equals the
+    world-frame one; the body frame is what makes a controller input invariant to where
+    the robot is and which way it faces.
+    """
+    dx = q_ref[..., 0] - q[..., 0]
+    dy = q_ref[..., 1] - q[..., 1]
+    c, s = torch.cos(q[..., 2]), torch.sin(q[..., 2])
+    dth = q_ref[..., 2] - q[..., 2]
+    if wrap:
+        dth = wrap_angle(dth)
+    return torch.stack((c * dx + s * dy, -s * dx + c * dy, dth), dim=-1)
+
+
+def nonholonomic_residual(q: torch.Tensor, q_dot: torch.Tensor) -> torch.Tensor:
+    """Eq. 5: -xdot sin(theta) + ydot cos(theta); zero for a robot that does not skid."""
+    return -q_dot[..., 0] * torch.sin(q[..., 2]) + q_dot[..., 1] * torch.cos(q[..., 2])
+
+
+def accessibility_matrix(theta: torch.Tensor, L: float) -> torch.Tensor:
+    """Eq. 9: the matrix [f, g, [f, g]] (..., 3, 3); its determinant is 1/L^2."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    one = torch.ones_like(theta)
+    zero = torch.zeros_like(theta)
+    rows = [
+        torch.stack((0.5 * c, 0.5 * c, -s / L), dim=-1),
+        torch.stack((0.5 * s, 0.5 * s, c / L), dim=-1),
+        torch.stack((one / L, -one / L, zero), dim=-1),
+    ]
+    return torch.stack(rows, dim=-2)
+
+
+@dataclass(frozen=True)
+class Unicycle:
+    """Forward-Euler discretisation of eq. 4 with sample time ``Ts``.
+
+    Args:
+        L: distance between the wheels in metres (paper: 0.306).
+        Ts: sample time in seconds (paper: 0.1).
+    """
+
+    L: float = 0.306
+    Ts: float = 0.1
+
+    def __post_init__(self):
+        for name in ("L", "Ts"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
+                raise ValueError(f"robot.{name} must be a positive finite number, got {v!r}")
+
+    def derivative(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Eq. 4: qdot (..., 3) for pose (..., 3) and wheel speeds (..., 2)."""
+        vw = wheels_to_body(u, self.L)
+        th = q[..., 2]
+        return torch.stack((vw[..., 0] * torch.cos(th), vw[..., 0] * torch.sin(th), vw[..., 1]), dim=-1)
+
+    def step(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One sample: q(k+1) = q(k) + Ts * qdot(q(k), u(k)); differentiable in q and u."""
+        return q + self.Ts * self.derivative(q, u)
+
+    def rollout(self, q0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Integrate wheel speeds u (..., N, 2) from q0 (..., 3); returns (..., N+1, 3)."""
+        qs = [q0]
+        for k in range(u.shape[-2]):
+            qs.append(self.step(qs[-1], u[..., k, :]))
+        return torch.stack(qs, dim=-2)
+
+    def jacobian_u(self, q: torch.Tensor) -> torch.Tensor:
+        """d q(k+1) / d u(k) (..., 3, 2): Ts times the input matrix of eq. 4."""
+        c, s = torch.cos(q[..., 2]), torch.sin(q[..., 2])
+        inv = torch.full_like(c, 1.0 / self.L)
+        rows = [torch.stack((0.5 * c, 0.5 * c), -1), torch.stack((0.5 * s, 0.5 * s), -1),
+                torch.stack((inv, -inv), -1)]
+        return self.Ts * torch.stack(rows, dim=-2)

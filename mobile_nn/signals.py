@@ -1,0 +1,139 @@
+"""Hybrid PRBS excitation for identification (paper section 4, fig. 5).
+
+Each wheel gets a random-amplitude PRBS (levels drawn uniformly, each held for a random
+number of samples) with a small, faster PRBS superimposed. Unbounded, such a signal spins
+the robot through tens of radians, far from anything the controller will see; with
+``box`` set, realisations are drawn in batches and only those whose whole pose trajectory
+stays inside the box are kept (rejection sampling, vectorised).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+
+from .robot import Unicycle
+
+__all__ = ["HybridPRBS", "ExcitationData", "prbs"]
+
+
+def prbs(gen: torch.Generator, batch: int, n: int, lo: float, hi: float, hold: Sequence[int],
+         small: float, small_hold: int = 1, dtype=torch.float64) -> torch.Tensor:
+    """Random-amplitude PRBS (batch, n): levels ~ U(lo, hi) held U{hold[0]..hold[1]} samples,
+    plus a +-small PRBS whose sign is redrawn every ``small_hold`` samples."""
+    h0, h1 = int(hold[0]), int(hold[1])
+    nseg = n // h0 + 1
+    dur = torch.randint(h0, h1 + 1, (batch, nseg), generator=gen)
+    ends = torch.cumsum(dur, dim=1)
+    idx = torch.searchsorted(ends, torch.arange(n).expand(batch, n).contiguous(), right=True)
+    amp = lo + (hi - lo) * torch.rand((batch, nseg), generator=gen, dtype=dtype)
+    out = torch.gather(amp, 1, idx)
+    if small > 0:
+        nsmall = -(-n // small_hold)
+        sign = 2.0 * torch.randint(0, 2, (batch, nsmall), generator=gen).to(dtype) - 1.0
+        out = out + small * sign.repeat_interleave(small_hold, dim=1)[:, :n]
+    return out
+
+
+@dataclass(frozen=True)
+class ExcitationData:
+    """Identification data: ``u`` (S, T, 2) wheel speeds, ``q`` (S, T+1, 3) poses."""
+
+    u: torch.Tensor
+    q: torch.Tensor
+    trials: int
+
+    @property
+    def n_patterns(self) -> int:
+        return self.u.shape[0] * self.u.shape[1]
+
+    def split(self, n_first: int) -> tuple["ExcitationData", "ExcitationData"]:
+        a = ExcitationData(self.u[:n_first], self.q[:n_first], self.trials)
+        b = ExcitationData(self.u[n_first:], self.q[n_first:], self.trials)
+        return a, b
+
+
+@dataclass(frozen=True)
+class HybridPRBS:
+    """Config of the hybrid excitation signal.
+
+    Args:
+        n_patterns: samples per sequence (paper: 125).
+        n_sequences: independent sequences (paper: 1); each starts at ``q0``.
+        level_range: [lo, hi] m/s of the random-amplitude PRBS levels.
+        hold: [min, max] samples a level is held.
+        small_amplitude: m/s of the superimposed fast PRBS.
+        small_hold: samples between sign changes of the fast PRBS.
+        q0: start pose of every sequence.
+        box: ``[[x_lo, y_lo, th_lo], [x_hi, y_hi, th_hi]]`` the excited poses must stay
+            in, or None for an unbounded PRBS.
+        batch: realisations simulated per rejection round.
+        max_trials: give up (with a clear error) after this many realisations.
+    """
+
+    n_patterns: int = 125
+    n_sequences: int = 1
+    level_range: Sequence[float] = (-0.4, 1.4)
+    hold: Sequence[int] = (4, 12)
+    small_amplitude: float = 0.05
+    small_hold: int = 1
+    q0: Sequence[float] = (0.75, -0.1, math.pi / 2)
+    box: Sequence[Sequence[float]] | None = ((-0.25, -1.25, -4.85), (1.75, 1.25, 2.05))
+    batch: int = 20000
+    max_trials: int = 2_000_000
+
+    def __post_init__(self):
+        if int(self.n_patterns) < 2:
+            raise ValueError(f"excitation.n_patterns must be >= 2, got {self.n_patterns!r}")
+        if int(self.n_sequences) < 1:
+            raise ValueError(f"excitation.n_sequences must be >= 1, got {self.n_sequences!r}")
+        lo, hi = self.level_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"excitation.level_range must be [lo, hi] with lo < hi, got {list(self.level_range)}")
+        if not (1 <= int(self.hold[0]) <= int(self.hold[1])):
+            raise ValueError(f"excitation.hold must be [min, max] with 1 <= min <= max, got {list(self.hold)}")
+        if not (math.isfinite(self.small_amplitude) and self.small_amplitude >= 0):
+            raise ValueError(f"excitation.small_amplitude must be >= 0, got {self.small_amplitude!r}")
+        if self.box is not None:
+            blo, bhi = self.box
+            q0 = list(self.q0)
+            if not all(a < q < b for a, q, b in zip(blo, q0, bhi)):
+                raise ValueError(f"excitation.q0 {q0} must lie inside excitation.box {list(map(list, self.box))}")
+
+    @property
+    def u_range(self) -> tuple[float, float]:
+        """Range the wheel speeds can take (levels plus the fast PRBS)."""
+        return (self.level_range[0] - self.small_amplitude, self.level_range[1] + self.small_amplitude)
+
+    def generate(self, robot: Unicycle, gen: torch.Generator, n_sequences: int | None = None,
+                 dtype=torch.float64) -> ExcitationData:
+        """Draw ``n_sequences`` realisations (default: the configured number)."""
+        want = int(self.n_sequences if n_sequences is None else n_sequences)
+        n = int(self.n_patterns)
+        lo, hi = self.level_range
+        q0 = torch.tensor(list(self.q0), dtype=dtype)
+        kept_u, kept_q, trials = [], [], 0
+        got = 0
+        while got < want:
+            if trials >= self.max_trials:
+                raise RuntimeError(
+                    f"excitation: only {got} of {want} PRBS realisations stayed inside the box "
+                    f"after {trials} trials; widen excitation.box or narrow excitation.level_range")
+            m = int(self.batch) if self.box is not None else want - got
+            u = torch.stack([prbs(gen, m, n, lo, hi, self.hold, self.small_amplitude,
+                                  self.small_hold, dtype) for _ in range(2)], dim=-1)
+            with torch.inference_mode():
+                q = robot.rollout(q0.expand(m, 3), u)
+            trials += m
+            if self.box is not None:
+                blo = torch.tensor(list(self.box[0]), dtype=dtype)
+                bhi = torch.tensor(list(self.box[1]), dtype=dtype)
+                ok = ((q > blo) & (q < bhi)).all(dim=-1).all(dim=-1)
+                u, q = u[ok], q[ok]
+            take = min(want - got, u.shape[0])
+            kept_u.append(u[:take].clone())
+            kept_q.append(q[:take].clone())
+            got += take
+        return ExcitationData(torch.cat(kept_u), torch.cat(kept_q), trials)

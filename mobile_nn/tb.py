@@ -1,0 +1,60 @@
+"""TensorBoard helpers: prefixed scalars, figures, and hparams in the run's own log dir."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from torch.utils.tensorboard import SummaryWriter
+from torch.utils.tensorboard.summary import hparams
+
+__all__ = ["Logger", "flat_hparams"]
+
+
+def flat_hparams(cfg: dict, prefix: str = "") -> dict:
+    """Flatten a nested config to scalar hparams (lists become strings)."""
+    out = {}
+    for k, v in cfg.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flat_hparams(v, key + "."))
+        elif isinstance(v, (bool, int, float, str)):
+            out[key] = v
+        elif v is None:
+            out[key] = "null"
+        else:
+            out[key] = str(v)
+    return out
+
+
+class Logger:
+    """Thin wrapper over SummaryWriter writing into ``log_dir`` (None disables it)."""
+
+    def __init__(self, log_dir: str | Path | None):
+        self.writer = SummaryWriter(str(log_dir)) if log_dir is not None else None
+
+    def scalar(self, tag: str, value: float, step: int) -> None:
+        if self.writer is not None and isinstance(value, (int, float)) and math.isfinite(value):
+            self.writer.add_scalar(tag, value, step)
+
+    def figure(self, tag: str, fig) -> None:
+        if self.writer is not None:
+            self.writer.add_figure(tag, fig, close=False)
+
+    def hparams(self, hp: dict, metrics: dict) -> None:
+        """Write the HParams summaries into this writer's own directory (not a sub-run,
+        which is what ``SummaryWriter.add_hparams`` would create), so sweep members line up
+        in the HParams tab."""
+        if self.writer is None:
+            return
+        metrics = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)}
+        exp, ssi, sei = hparams(hp, metrics)
+        fw = self.writer._get_file_writer()
+        for s in (exp, ssi, sei):
+            fw.add_summary(s)
+        for k, v in metrics.items():
+            self.writer.add_scalar(k, v, 0)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.flush()
+            self.writer.close()
