@@ -84,7 +84,18 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                                                           parallel=parallel)
             mse = float(pose_sq_error(q_target, pred).mean())
             T = data.u.shape[-2]
-            chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
+            if cfg.optimizer == "lbfgs":
+                def closure():
+                    opt.zero_grad(set_to_none=True)
+                    q_hat, _ = predictor.step(data.u, q_in, tuple(state))
+                    loss = _scaled_loss(predictor, q_target, q_hat).mean()
+                    loss.backward()
+                    _check_finite(loss, params, stage, ep)
+                    return loss
+                opt.step(closure)
+                chunks = ()
+            else:
+                chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
             for idx in chunks:
                 q_hat, _ = predictor.step(data.u[..., idx, :], q_in[..., idx, :],
                                           tuple(s[..., idx, :] for s in state))

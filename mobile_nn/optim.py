@@ -8,7 +8,7 @@ import torch
 
 __all__ = ["StageConfig", "make_optimizer", "lr_at"]
 
-OPTIMIZERS = ("adam", "sgd")
+OPTIMIZERS = ("adam", "sgd", "lbfgs")
 SCHEDULES = ("constant", "cosine")
 
 
@@ -19,7 +19,9 @@ class StageConfig:
     Args:
         epochs: passes over the data (identification) or the reference (controller).
         lr: learning rate (the paper's eta).
-        optimizer: ``adam`` or ``sgd`` (plain gradient descent, the paper's rule).
+        optimizer: ``adam``, ``sgd`` (plain gradient descent, the paper's rule) or
+            ``lbfgs`` (full-batch quasi-Newton with a strong-Wolfe line search; with
+            ``batched`` it runs ``updates_per_epoch`` iterations per epoch on the whole data).
         mode: ``batched``: one update per epoch from the loss of every pattern at once
             (recurrent state recorded in a no-gradient pass and treated as an input, as
             eq. 15-26 do); ``per_pattern``: one update per pattern / per control step, the
@@ -60,6 +62,9 @@ class StageConfig:
 def make_optimizer(params, cfg: StageConfig) -> torch.optim.Optimizer:
     if cfg.optimizer == "adam":
         return torch.optim.Adam(params, lr=cfg.lr)
+    if cfg.optimizer == "lbfgs":
+        return torch.optim.LBFGS(params, lr=cfg.lr, max_iter=cfg.updates_per_epoch, history_size=20,
+                                 line_search_fn="strong_wolfe")
     return torch.optim.SGD(params, lr=cfg.lr)
 
 
