@@ -89,8 +89,10 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
     """Train ``controller`` online through the frozen ``predictor`` (or, as an ablation,
     through the differentiable plant itself with ``jacobian='plant'``).
 
-    The monitored MSE of an epoch is the closed-loop tracking MSE on the plant the robot
-    actually drove during that epoch; ``keep_best`` keeps the weights of the best one.
+    ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss,
+    which shows the controller errors around the reference and not only along one path.
+    The monitored MSE of an epoch is the closed-loop tracking MSE of the first robot on the
+    plant it actually drove during that epoch; ``keep_best`` keeps the best epoch's weights.
     Returns the history; ``res.model_mse`` holds eq. 32's MSE (reference vs prediction).
     """
     if frame not in FRAMES:
@@ -116,7 +118,9 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
             g["lr"] = lr_at(cfg, ep)
         if cfg.mode == "batched":
             ro = closed_loop(controller, plant, ref, q0, n)
-            mse = float(pose_sq_error(qr1, ro.q[..., 1:, :]).mean())
+            # monitored: the first robot of a batch (the nominal start pose)
+            q_mon = ro.q if ro.q.dim() == 2 else ro.q.reshape(-1, n + 1, 3)[0]
+            mse = float(pose_sq_error(qr1, q_mon[1:]).mean())
             state = None
             if jacobian == "predictor":
                 _, (_, *state) = predictor.record_states(ro.u, ro.q)

@@ -113,9 +113,10 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
         ref = traj.reference(n_steps, robot.Ts, dtype=dtype)
         q0 = torch.tensor(traj.start_pose(), dtype=dtype)
         controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
+        q0_train = _start_poses(q0, int(ccfg.get("train_robots", 1)), ccfg.get("start_noise", [0, 0, 0]), g_ctrl)
         before = {k: v.clone() for k, v in predictor.state_dict().items()}
         t = time.perf_counter()
-        ctrl = train_controller(controller, predictor, robot, ref, q0, stage_config(ccfg),
+        ctrl = train_controller(controller, predictor, robot, ref, q0_train, stage_config(ccfg),
                                 frame=ccfg.get("frame", "exact"), jacobian=ccfg.get("jacobian", "predictor"),
                                 log=logger.scalar, progress=progress)
         timing["controller"] = time.perf_counter() - t
@@ -159,6 +160,15 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
         logger.close()
     write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def _start_poses(q0: torch.Tensor, n: int, noise, gen: torch.Generator) -> torch.Tensor:
+    """The nominal start pose, plus n-1 copies offset by Gaussian noise (std per component)."""
+    if n <= 1:
+        return q0
+    std = torch.as_tensor(list(noise), dtype=q0.dtype)
+    offsets = torch.randn((n - 1, 3), generator=gen, dtype=q0.dtype) * std
+    return torch.cat((q0[None], q0 + offsets), dim=0)
 
 
 def _hparam_view(cfg: dict) -> dict:

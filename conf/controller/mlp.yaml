@@ -8,8 +8,8 @@ model:
   inputs: error            # error: body-frame errors (invariant) | paper: absolute poses
   activation: bipolar
   init_scale: 0.5
-epochs: 300                # one epoch = one pass over the reference from q(0)
-lr: 0.03
+epochs: 500                # one epoch = one pass over the reference from q(0)
+lr: 0.015
 optimizer: adam
 mode: batched              # batched | per_pattern (one SGD step per control step, the paper)
 schedule: cosine
@@ -19,3 +19,5 @@ updates_per_epoch: 10
 frame: exact               # exact | literal (eq. 42/48 as printed)
 jacobian: predictor        # predictor (the paper) | plant (ablation: true kinematics)
 train_periods: 1
+train_robots: 8            # robots per training rollout; the first starts at q(0)
+start_noise: [0.1, 0.1, 0.3]  # std of the other robots' start-pose offsets (m, m, rad)

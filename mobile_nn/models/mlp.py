@@ -66,13 +66,14 @@ class MLPController(Controller):
         un = (u_prev - self.u_centre) / self.u_scale
         if self.inputs_kind == "paper":
             qc, qs = self.q_centre, self.q_scale
-            return torch.cat((pose_features(q_ref1, qc, qs, "pose"), pose_features(q, qc, qs, "pose"), un),
-                             dim=-1)
+            return torch.cat((pose_features(q_ref1, qc, qs, "pose").expand_as(q), pose_features(q, qc, qs, "pose"),
+                              un), dim=-1)
         # body-frame error to q_r(k+1) and body-frame reference increment q_r(k+2) - q_r(k+1),
         # with one cos/sin of the heading (this runs every control step: few ops matter)
         th = q[..., 2:3]
         c, s = torch.cos(th), torch.sin(th)
-        d = torch.cat((q_ref1 - q, q_ref2 - q_ref1), dim=-1)
+        d1 = q_ref1 - q
+        d = torch.cat((d1, (q_ref2 - q_ref1).expand_as(d1)), dim=-1)
         x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
         t1 = t[..., :1]
         t = torch.cat((torch.atan2(torch.sin(t1), torch.cos(t1)), t[..., 1:]), dim=-1)
