@@ -162,3 +162,92 @@ def train_main(cfg: DictConfig, out_dir: str | Path) -> float:
     metrics = run_training(parts, plain, out)
     obj = metrics.get(cfg.get("objective", "tracking.mse"), math.inf)
     return float(obj) if metrics.get("status") == "ok" else math.inf
+
+
+def _instantiate(cfg: DictConfig, key: str):
+    from hydra.utils import instantiate
+
+    node = OmegaConf.select(cfg, key)
+    if node is None:
+        raise ConfigError(f"{key} is missing")
+    try:
+        return instantiate(node, _convert_="all")
+    except Exception as e:
+        cause = e.__cause__ or e
+        msg = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
+        raise ConfigError(f"{key}: {msg}") from None
+
+
+def load_run_models(run_dir: str | Path):
+    """predictor and controller of a training run dir, rebuilt from their checkpoints."""
+    from .checkpoint import load_checkpoint
+    from .models import from_checkpoint
+
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise CheckpointError(f"run={run}: no such run directory")
+    models = []
+    for name in ("predictor.pt", "controller.pt"):
+        models.append(from_checkpoint(load_checkpoint(run / name), run / name))
+    from .models.base import Controller, Predictor
+
+    if not isinstance(models[0], Predictor) or not isinstance(models[1], Controller):
+        raise CheckpointError(f"run={run}: predictor.pt / controller.pt hold the wrong kinds of model")
+    return models[0], models[1]
+
+
+def make_tracker(ccfg: DictConfig, run_dir, name: str | None = None):
+    """The TrackingController a ``controller`` config describes."""
+    from .tracking import NeuralTracker
+
+    kind = ccfg.get("kind", "neural")
+    if kind == "neural":
+        if run_dir is None:
+            raise ConfigError("run=null: the neural controller needs run=<training run dir>")
+        predictor, controller = load_run_models(run_dir)
+        if not (isinstance(ccfg.get("adapt_lr", 0.01), (int, float)) and ccfg.get("adapt_lr", 0.01) > 0):
+            raise ConfigError(f"controller.adapt_lr={ccfg.get('adapt_lr')!r}: must be a positive number")
+        return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)),
+                             adapt_lr=float(ccfg.get("adapt_lr", 0.01)),
+                             adapt_optimizer=ccfg.get("adapt_optimizer", "sgd"),
+                             frame=ccfg.get("frame", "exact"), name=name,
+                             adapt_error=ccfg.get("adapt_error", "measured"))
+    tracker = _instantiate(OmegaConf.create({"controller": ccfg}), "controller.tracker")
+    if name:
+        tracker.name = name
+    return tracker
+
+
+def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
+    """What ``scripts/evaluate.py`` runs; returns tracking.mse."""
+    import torch
+
+    from .evaluation import episode_metrics, evaluate, write_episode
+    from .pipeline import DTYPES
+    from .tb import Logger, flat_hparams
+
+    out = Path(out_dir)
+    if cfg.get("dtype") not in DTYPES:
+        raise ConfigError(f"dtype={cfg.get('dtype')!r}: must be one of {list(DTYPES)}")
+    _require_positive(cfg, "robot.L")
+    _require_positive(cfg, "robot.Ts")
+    robot = _instantiate(cfg, "robot")
+    trajectory = _instantiate(cfg, "trajectory")
+    scenario = _instantiate(cfg, "scenario")
+    if getattr(trajectory, "name", "") == "mixed":
+        raise ConfigError("trajectory=mixed is for training; evaluate on a named trajectory")
+    torch.set_num_threads(int(cfg.get("threads", 1)))
+    tracker = make_tracker(cfg.controller, cfg.get("run"))
+    atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
+    ep = evaluate(tracker, robot, trajectory, scenario, dtype=DTYPES[cfg.dtype], progress=bool(cfg.progress))
+    metrics = episode_metrics(ep)
+    metrics.update({"controller": tracker.name, "trajectory": trajectory.name, "scenario": scenario.name,
+                    "run": None if cfg.get("run") is None else str(cfg.run)})
+    logger = Logger(out / "tb")
+    try:
+        write_episode(out, ep, metrics, logger, figures=bool(cfg.figures), animate=bool(cfg.animate))
+        logger.hparams(flat_hparams(OmegaConf.to_container(cfg, resolve=True)),
+                       {k.replace(".", "/", 1): v for k, v in metrics.items() if k.startswith("tracking.")})
+    finally:
+        logger.close()
+    return float(metrics["tracking.mse"]) if metrics["status"] == "ok" else math.inf

@@ -38,8 +38,10 @@ class Rollout:
 
 
 def _refs(ref: Reference, n: int):
+    """q_r(k+1) and q_r(k+2) for k = 0..n-1; a batched reference (..., N, 3) gives each
+    robot its own reference."""
     qe = ref.q_ext
-    return qe[1:n + 1], qe[2:n + 2]
+    return qe[..., 1:n + 1, :], qe[..., 2:n + 2, :]
 
 
 @torch.no_grad()
@@ -52,7 +54,7 @@ def closed_loop(controller: Controller, plant: Unicycle, ref: Reference, q0: tor
     u_prev = q0.new_zeros(q0.shape[:-1] + (2,))  # the robot is at rest before k = 0
     qs, us, ups = [q], [], []
     for k in range(n):
-        u = controller(controller.features(q, qr1[k], qr2[k], u_prev))
+        u = controller(controller.features(q, qr1[..., k, :], qr2[..., k, :], u_prev))
         ups.append(u_prev)
         q = plant.step(q, u)
         qs.append(q)
@@ -120,7 +122,8 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
             ro = closed_loop(controller, plant, ref, q0, n)
             # monitored: the first robot of a batch (the nominal start pose)
             q_mon = ro.q if ro.q.dim() == 2 else ro.q.reshape(-1, n + 1, 3)[0]
-            mse = float(pose_sq_error(qr1, q_mon[1:]).mean())
+            r_mon = qr1 if qr1.dim() == 2 else qr1.reshape(-1, n, 3)[0]
+            mse = float(pose_sq_error(r_mon, q_mon[1:]).mean())
             state = None
             if jacobian == "predictor":
                 _, (_, *state) = predictor.record_states(ro.u, ro.q)
@@ -128,16 +131,16 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
             model_sq = 0.0
             for idx in chunks:
                 q_k = ro.q[..., idx, :]
-                u = controller(controller.features(q_k, qr1[idx], qr2[idx], ro.u_prev[..., idx, :]))
+                u = controller(controller.features(q_k, qr1[..., idx, :], qr2[..., idx, :], ro.u_prev[..., idx, :]))
                 st = None if state is None else tuple(s[..., idx, :] for s in state)
                 q_m = _predict(predictor, plant, jacobian, u, q_k, st)
-                per_step = model_loss(qr1[idx], q_m, frame)
+                per_step = model_loss(qr1[..., idx, :], q_m, frame)
                 loss = per_step.mean()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 _check(loss, params, stage, ep)
                 opt.step()
-                model_sq += float(pose_sq_error(qr1[idx], q_m.detach()).sum())
+                model_sq += float(pose_sq_error(qr1[..., idx, :], q_m.detach()).sum())
             model_mse = model_sq / (n * max(1, ro.q[..., 0, 0].numel()))
         else:
             mse, model_mse = _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n,
@@ -168,13 +171,13 @@ def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, 
     state = None if predictor is None else predictor.initial_state(q0.shape[:-1])
     sq, msq = 0.0, 0.0
     for k in range(n):
-        u = controller(controller.features(q, qr1[k], qr2[k], u_prev))
+        u = controller(controller.features(q, qr1[..., k, :], qr2[..., k, :], u_prev))
         if jacobian == "plant":
             q_m = plant.step(q, u)
         else:
             q_m, state = predictor.step(u, q, state)
             state = tuple(s.detach() for s in state)
-        loss = model_loss(qr1[k], q_m, frame).mean()
+        loss = model_loss(qr1[..., k, :], q_m, frame).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         _check(loss, params, stage, ep)
@@ -182,8 +185,8 @@ def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, 
         u = u.detach()
         with torch.no_grad():
             q = plant.step(q, u)
-            sq += float(pose_sq_error(qr1[k], q).mean())
-            msq += float(pose_sq_error(qr1[k], q_m.detach()).mean())
+            sq += float(pose_sq_error(qr1[..., k, :], q).reshape(-1)[0])
+            msq += float(pose_sq_error(qr1[..., k, :], q_m.detach()).reshape(-1)[0])
         u_prev = u
     return sq / n, msq / n
 

@@ -132,3 +132,15 @@ def errors_figure(q_ref: np.ndarray, q: np.ndarray, Ts: float):
     ax[-1].set_xlabel("time (s)")
     fig.tight_layout()
     return fig
+
+
+def per_period_figure(per_period_rmse: list[float]):
+    """Position RMSE of each period: does the error fall while the controller adapts?"""
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.semilogy(np.arange(1, len(per_period_rmse) + 1), per_period_rmse, "o-")
+    ax.set_xlabel("period")
+    ax.set_ylabel("position RMSE (m)")
+    ax.set_title("error per period")
+    ax.set_xticks(np.arange(1, len(per_period_rmse) + 1))
+    fig.tight_layout()
+    return fig

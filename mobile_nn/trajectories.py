@@ -8,13 +8,14 @@ config (or a user) can ask for it by that name.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, ClassVar, Sequence
 
 import numpy as np
 import torch
 
-__all__ = ["Reference", "Trajectory", "Lemniscate", "register", "get", "names", "TRAJECTORIES"]
+__all__ = ["Reference", "Trajectory", "Lemniscate", "Circle", "Figure8", "Sinusoid", "Line", "RoundedSquare",
+           "Waypoints", "Mixed", "register", "get", "names", "TRAJECTORIES"]
 
 TRAJECTORIES: dict[str, type["Trajectory"]] = {}
 
@@ -151,3 +152,302 @@ class Lemniscate(Trajectory):
         w = 2.0 * math.pi / self.period
         return (self.centre[0] + self.amplitude_x * np.sin(w * t),
                 self.centre[1] + self.amplitude_y * np.sin(2.0 * w * t))
+
+
+def _finite_pair(name, v):
+    v = list(v)
+    if len(v) != 2 or not all(isinstance(a, (int, float)) and math.isfinite(a) for a in v):
+        raise ValueError(f"trajectory.{name} must be two finite numbers, got {v!r}")
+
+
+def _positive(name, v):
+    if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+        raise ValueError(f"trajectory.{name} must be a positive finite number, got {v!r}")
+
+
+@register("circle")
+@dataclass(frozen=True)
+class Circle(Trajectory):
+    """A circle of ``radius`` about ``centre``, one lap per ``period``; ``direction`` +1 is
+    counter-clockwise, -1 clockwise. Starts at angle ``phase`` (rad) on the circle."""
+
+    period: float = 15.0
+    radius: float = 0.8
+    centre: Sequence[float] = (0.75, 0.0)
+    direction: int = 1
+    phase: float = 0.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        _positive("radius", self.radius)
+        _finite_pair("centre", self.centre)
+        if self.direction not in (1, -1):
+            raise ValueError(f"trajectory.direction must be 1 or -1, got {self.direction!r}")
+
+    def position(self, t):
+        a = self.phase + self.direction * 2.0 * math.pi * t / self.period
+        return self.centre[0] + self.radius * np.cos(a), self.centre[1] + self.radius * np.sin(a)
+
+
+@register("figure8")
+@dataclass(frozen=True)
+class Figure8(Trajectory):
+    """Gerono's lemniscate: x = cx + a cos(w t), y = cy + (a / 2) sin(2 w t) * scale_y,
+    starting at its rightmost point (the paper's lemniscate starts at the crossing)."""
+
+    period: float = 12.0
+    amplitude: float = 0.9
+    scale_y: float = 1.6
+    centre: Sequence[float] = (0.75, 0.0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        _positive("amplitude", self.amplitude)
+        _positive("scale_y", self.scale_y)
+        _finite_pair("centre", self.centre)
+
+    def position(self, t):
+        w = 2.0 * math.pi / self.period
+        return (self.centre[0] + self.amplitude * np.cos(w * t),
+                self.centre[1] + 0.5 * self.amplitude * self.scale_y * np.sin(2.0 * w * t))
+
+
+@register("sinusoid")
+@dataclass(frozen=True)
+class Sinusoid(Trajectory):
+    """y oscillates with ``amplitude`` and ``period`` while x advances at ``speed``."""
+
+    period: float = 10.0
+    amplitude: float = 0.5
+    speed: float = 0.19
+    start: Sequence[float] = (-0.2, 0.0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        _positive("amplitude", self.amplitude)
+        _positive("speed", self.speed)
+        _finite_pair("start", self.start)
+
+    def position(self, t):
+        return (self.start[0] + self.speed * t,
+                self.start[1] + self.amplitude * np.sin(2.0 * math.pi * t / self.period))
+
+
+@register("line")
+@dataclass(frozen=True)
+class Line(Trajectory):
+    """A straight line from ``start`` at ``speed`` along ``heading`` (rad); ``period`` only
+    sets the length of one 'period' of a run."""
+
+    period: float = 10.0
+    start: Sequence[float] = (-0.2, -0.8)
+    heading: float = 0.7
+    speed: float = 0.25
+
+    def __post_init__(self):
+        super().__post_init__()
+        _positive("speed", self.speed)
+        _finite_pair("start", self.start)
+        if not math.isfinite(self.heading):
+            raise ValueError(f"trajectory.heading must be finite, got {self.heading!r}")
+
+    def position(self, t):
+        return (self.start[0] + self.speed * t * math.cos(self.heading),
+                self.start[1] + self.speed * t * math.sin(self.heading))
+
+
+@register("rounded_square")
+@dataclass(frozen=True)
+class RoundedSquare(Trajectory):
+    """A square of ``side`` with corners rounded to ``corner_radius`` (so the heading is
+    continuous), counter-clockwise at constant speed, one lap per ``period``; starts in
+    the middle of the bottom side heading +x."""
+
+    period: float = 20.0
+    side: float = 1.6
+    corner_radius: float = 0.3
+    centre: Sequence[float] = (0.75, 0.0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        _positive("side", self.side)
+        _positive("corner_radius", self.corner_radius)
+        _finite_pair("centre", self.centre)
+        if 2 * self.corner_radius > self.side:
+            raise ValueError(f"trajectory.corner_radius must be at most side/2, got {self.corner_radius!r}")
+
+    def position(self, t):
+        r, h = self.corner_radius, 0.5 * self.side
+        straight = self.side - 2 * r
+        arc = 0.5 * math.pi * r
+        per = 4 * (straight + arc)
+        s = np.mod(np.asarray(t) * per / self.period + 0.5 * straight, per)  # start mid-bottom
+        x = np.empty_like(s)
+        y = np.empty_like(s)
+        seg = straight + arc
+        for i in range(4):
+            # side i runs along direction phi = i * pi/2 starting after corner i-1
+            phi = i * 0.5 * math.pi
+            d = np.array([math.cos(phi), math.sin(phi)])
+            n = np.array([-math.sin(phi), math.cos(phi)])  # inward normal (ccw)
+            p0 = -h * n + (-h + r) * d  # start of the straight part of side i
+            m = (s >= i * seg) & (s < (i + 1) * seg)
+            si = s[m] - i * seg
+            on_line = si < straight
+            px = np.where(on_line, p0[0] + si * d[0], 0.0)
+            py = np.where(on_line, p0[1] + si * d[1], 0.0)
+            c = p0 + straight * d + r * n  # centre of the corner after side i
+            a = (si - straight) / r - 0.5 * math.pi + phi
+            px = np.where(on_line, px, c[0] + r * np.cos(a))
+            py = np.where(on_line, py, c[1] + r * np.sin(a))
+            x[m], y[m] = px, py
+        return self.centre[0] + x, self.centre[1] + y
+
+
+@register("waypoints")
+@dataclass(frozen=True)
+class Waypoints(Trajectory):
+    """A smooth (C1, centripetal Catmull-Rom) spline through ``points`` driven at constant
+    ``speed``; after the last point it continues along the final tangent. ``period`` is the
+    time from the first point to the last (set from the length and speed when null)."""
+
+    points: Sequence[Sequence[float]] = ((0.0, -0.8), (0.8, -0.4), (1.4, 0.4), (0.6, 0.9), (0.0, 0.3))
+    speed: float = 0.25
+    period: float | None = None
+
+    def __post_init__(self):
+        pts = [list(p) for p in self.points]
+        if len(pts) < 2:
+            raise ValueError(f"trajectory.points needs at least two points, got {len(pts)}")
+        for p in pts:
+            if len(p) != 2 or not all(isinstance(a, (int, float)) and math.isfinite(a) for a in p):
+                raise ValueError(f"trajectory.points must be [x, y] pairs of finite numbers, got {p!r}")
+        arr = np.asarray(pts, dtype=np.float64)
+        if (np.hypot(*np.diff(arr, axis=0).T) < 1e-9).any():
+            raise ValueError("trajectory.points has repeated consecutive points")
+        _positive("speed", self.speed)
+        s_tab, xy_tab = self._table()
+        if self.period is None:
+            object.__setattr__(self, "period", float(s_tab[-1] / self.speed))
+        super().__post_init__()
+        object.__setattr__(self, "_s", s_tab)
+        object.__setattr__(self, "_xy", xy_tab)
+
+    def _table(self, per_segment: int = 400):
+        p = np.asarray([list(q) for q in self.points], dtype=np.float64)
+        ext = np.vstack((2 * p[0] - p[1], p, 2 * p[-1] - p[-2]))
+        out = []
+        for i in range(1, len(ext) - 2):
+            p0, p1, p2, p3 = ext[i - 1], ext[i], ext[i + 1], ext[i + 2]
+            t0 = 0.0
+            t1 = t0 + np.linalg.norm(p1 - p0) ** 0.5
+            t2 = t1 + np.linalg.norm(p2 - p1) ** 0.5
+            t3 = t2 + np.linalg.norm(p3 - p2) ** 0.5
+            tt = np.linspace(t1, t2, per_segment, endpoint=False)[:, None]
+            a1 = (t1 - tt) / (t1 - t0) * p0 + (tt - t0) / (t1 - t0) * p1
+            a2 = (t2 - tt) / (t2 - t1) * p1 + (tt - t1) / (t2 - t1) * p2
+            a3 = (t3 - tt) / (t3 - t2) * p2 + (tt - t2) / (t3 - t2) * p3
+            b1 = (t2 - tt) / (t2 - t0) * a1 + (tt - t0) / (t2 - t0) * a2
+            b2 = (t3 - tt) / (t3 - t1) * a2 + (tt - t1) / (t3 - t1) * a3
+            out.append((t2 - tt) / (t2 - t1) * b1 + (tt - t1) / (t2 - t1) * b2)
+        out.append(p[-1:])
+        xy = np.vstack(out)
+        s = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))))
+        return s, xy
+
+    def position(self, t):
+        s = self.speed * np.asarray(t, dtype=np.float64)
+        x = np.interp(s, self._s, self._xy[:, 0])
+        y = np.interp(s, self._s, self._xy[:, 1])
+        # outside the spline: continue along the end tangents at the same speed
+        for mask, (i0, i1), s_edge in ((s > self._s[-1], (-2, -1), self._s[-1]), (s < 0, (0, 1), 0.0)):
+            if mask.any():
+                d = self._xy[i1] - self._xy[i0]
+                d = d / np.linalg.norm(d)
+                base = self._xy[-1] if s_edge else self._xy[0]
+                x = np.where(mask, base[0] + (s - s_edge) * d[0], x)
+                y = np.where(mask, base[1] + (s - s_edge) * d[1], y)
+        return x, y
+
+
+@register("mixed")
+@dataclass(frozen=True)
+class Mixed(Trajectory):
+    """For training only: a random draw of trajectories (kinds and parameters) and start
+    poses, one per training robot. Member 0 is always ``first`` (by default the paper's
+    lemniscate from its start pose), so the run's tracking metrics stay comparable.
+
+    Args:
+        kinds: trajectory names to draw from.
+        n: how many references per training rollout.
+        steps: samples per reference (all the same length, so they batch).
+        period_range: [lo, hi] seconds; each drawn trajectory's period is scaled into it.
+        scale_range: [lo, hi] size factor applied to each kind's default size.
+        start_noise: std of the start-pose offset (m, m, rad) for members 1..n-1.
+        seed: the draw's own seed (offset by the run's seed).
+    """
+
+    kinds: Sequence[str] = ("lemniscate", "circle", "figure8", "sinusoid", "line", "rounded_square")
+    n: int = 16
+    steps: int = 100
+    period_range: Sequence[float] = (8.0, 20.0)
+    scale_range: Sequence[float] = (0.6, 1.2)
+    start_noise: Sequence[float] = (0.1, 0.1, 0.3)
+    first: str = "lemniscate"
+    period: float = 10.0
+    seed: int = 0
+
+    def __post_init__(self):
+        super().__post_init__()
+        for k in list(self.kinds) + [self.first]:
+            if k not in TRAJECTORIES or k == "mixed":
+                raise ValueError(f"trajectory.kinds: unknown trajectory {k!r}; known: {', '.join(names())}")
+        if int(self.n) < 1 or int(self.steps) < 1:
+            raise ValueError("trajectory.n and trajectory.steps must be >= 1")
+
+    def _draw(self, rng: np.random.Generator, kind: str) -> Trajectory:
+        cls = TRAJECTORIES[kind]
+        base = cls()
+        f = rng.uniform(*self.scale_range)
+        T = rng.uniform(*self.period_range)
+        params = {"period": T}
+        for size in ("radius", "amplitude", "amplitude_x", "amplitude_y", "side", "corner_radius"):
+            if hasattr(base, size):
+                params[size] = getattr(base, size) * f
+        if hasattr(base, "direction"):
+            params["direction"] = int(rng.choice([-1, 1]))
+        if hasattr(base, "phase"):
+            params["phase"] = float(rng.uniform(0, 2 * math.pi))
+        if hasattr(base, "heading") and kind == "line":
+            params["heading"] = float(rng.uniform(-math.pi, math.pi))
+        if hasattr(base, "speed"):
+            params["speed"] = base.speed * f
+        if kind == "lemniscate":
+            params["q0"] = None
+        return cls(**params)
+
+    def members(self, run_seed: int = 0) -> list[Trajectory]:
+        rng = np.random.default_rng([int(self.seed), int(run_seed)])
+        out = [TRAJECTORIES[self.first]()]
+        for _ in range(int(self.n) - 1):
+            out.append(self._draw(rng, str(rng.choice(list(self.kinds)))))
+        return out
+
+    def batch(self, Ts: float, run_seed: int = 0, dtype=torch.float64):
+        """(Reference batched over members, start poses (n, 3))."""
+        rng = np.random.default_rng([int(self.seed), int(run_seed), 1])
+        mem = self.members(run_seed)
+        refs = [m.reference(int(self.steps), Ts, dtype=dtype) for m in mem]
+        q0 = [torch.tensor(mem[0].start_pose(), dtype=dtype)]
+        for r in refs[1:]:
+            q0.append(r.q[0] + torch.as_tensor(rng.normal(0, 1, 3) * np.asarray(self.start_noise), dtype=dtype))
+        ref = Reference(t=refs[0].t, q_ext=torch.stack([r.q_ext for r in refs]),
+                        v=torch.stack([r.v for r in refs]), omega=torch.stack([r.omega for r in refs]),
+                        Ts=Ts, period_steps=int(self.steps))
+        return ref, torch.stack(q0), refs[0]
+
+    def position(self, t):
+        return TRAJECTORIES[self.first]().position(t)
+
+    def start_pose(self):
+        return TRAJECTORIES[self.first]().start_pose()

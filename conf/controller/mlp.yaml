@@ -21,3 +21,8 @@ jacobian: predictor        # predictor (the paper) | plant (ablation: true kinem
 train_periods: 1
 train_robots: 8            # robots per training rollout; the first starts at q(0)
 start_noise: [0.1, 0.1, 0.3]  # std of the other robots' start-pose offsets (m, m, rad)
+# evaluation (scripts/evaluate.py): keep learning online through the frozen predictor
+adapt: false
+adapt_lr: 0.001
+adapt_optimizer: adam      # adam | sgd (the paper's rule)
+adapt_error: measured      # measured (real error, predictor Jacobian) | model (eq. 32)

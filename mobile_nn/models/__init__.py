@@ -4,3 +4,31 @@ from .elman import ModifiedElman
 from .mlp import MLPController
 
 __all__ = ["Controller", "Predictor", "ModifiedElman", "MLPController"]
+
+
+def from_checkpoint(payload: dict, path="checkpoint"):
+    """Rebuild a model from a checkpoint's plain metadata and load its weights."""
+    from ..checkpoint import load_into
+    from ..errors import CheckpointError
+    from ..scaling import Scaling
+
+    meta = payload.get("metadata") or {}
+    kind = meta.get("kind")
+    builders = {"elman": (ModifiedElman, ("hidden", "activation", "target", "features", "name")),
+                "mlp": (MLPController, ("hidden", "inputs", "activation", "name"))}
+    builders.update(_EXTRA_BUILDERS)
+    if kind not in builders:
+        raise CheckpointError(f"{path}: unknown model kind {kind!r} in its metadata")
+    cls, keys = builders[kind]
+    try:
+        sc = Scaling(**meta["scaling"])
+        dtype = next(iter(payload["state_dict"].values())).dtype
+        model = cls(sc, dtype=dtype, **{k: meta[k] for k in keys if k in meta})
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: metadata does not describe a buildable model ({e})") from None
+    load_into(model, payload, path)
+    return model
+
+
+#: kind -> (class, metadata keys passed to the constructor); other predictors register here
+_EXTRA_BUILDERS: dict = {}

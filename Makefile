@@ -1,0 +1,28 @@
+# One-command set-up and the main jobs. PY is the project's virtualenv interpreter.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test paper clean
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	# the CPU build of torch 2.13.0 first, so nothing below can pull another build
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) scripts/train.py
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+paper: $(STAMP)
+	$(PY) scripts/train.py experiment=paper
+
+clean:
+	rm -rf outputs

@@ -1,0 +1,358 @@
+"""Classical baselines behind the :class:`~mobile_nn.tracking.TrackingController` interface.
+
+* :class:`Kanayama`: the tracking law of Kanayama et al. (ICRA 1990), a nonlinear
+  state feedback on the robot-frame error plus the reference velocities as feedforward.
+* :class:`NMPC`: nonlinear model-predictive control with CasADi on the nominal forward-Euler
+  kinematics of :class:`~mobile_nn.robot.Unicycle`, wheel-speed bounds honoured.
+
+Neither needs training. ``python -m mobile_nn.baselines`` runs both (and a feedforward-only
+controller) on the paper's lemniscate and prints the numbers quoted in
+``docs/sections/baselines.md``.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import ConfigError
+from .robot import Unicycle, body_to_wheels, robot_frame_error
+from .tracking import TrackingController
+from .trajectories import Reference
+
+__all__ = ["Kanayama", "NMPC", "KANAYAMA_TARGETS", "NMPC_SOLVERS"]
+
+KANAYAMA_TARGETS = ("current", "next")
+NMPC_SOLVERS = ("sqp_qrqp", "sqp_qpoases", "sqp_osqp", "ipopt")
+
+
+def _finite(name: str, value: Any, *, minimum: float | None = None, strict: bool = False,
+            allow_none: bool = False) -> float | None:
+    """A finite float (optionally >= / > ``minimum``); else ConfigError naming ``name``."""
+    if value is None and allow_none:
+        return None
+    ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
+          and math.isfinite(value))
+    if ok and minimum is not None:
+        ok = value > minimum if strict else value >= minimum
+    if not ok:
+        rel = "" if minimum is None else (f" > {minimum:g}" if strict else f" >= {minimum:g}")
+        none = " (or null)" if allow_none else ""
+        raise ConfigError(f"{name} must be a finite number{rel}{none}, got {value!r}")
+    return float(value)
+
+
+def _feedforward(ref: Reference, L: float) -> torch.Tensor:
+    """Wheel speeds (M, 2) of the reference chords: driving these from q_r(0) with the
+    Euler plant reproduces the (forward-difference) reference exactly."""
+    return body_to_wheels(torch.stack((ref.v, ref.omega), dim=-1), L)
+
+
+# --------------------------------------------------------------------------- Kanayama
+class Kanayama(TrackingController):
+    """Kanayama et al. 1990 tracking law, batched over leading dimensions.
+
+    With e = (e_x, e_y, e_theta) = robot_frame_error(q_r, q)::
+
+        v     = v_r cos(e_theta) + K_x e_x
+        omega = omega_r + v_r (K_y e_y + K_theta sin(e_theta))
+
+    then (v, omega) -> (V_R, V_L) with the wheel base ``L``.
+
+    Args:
+        K_x, K_theta: gains (>= 0). Defaults were tuned once on the paper's lemniscate
+            from its start pose (``benchmarks/tune_kanayama.py``).
+        K_y: lateral gain; ``None`` gives the critically damped K_theta^2 / 4 (the
+            linearised lateral error then has a double pole).
+        L: distance between the wheels (m).
+        v_max: wheel-speed bound (m/s); ``None`` = unbounded. A command beyond it is
+            scaled down as a whole (both wheels by the same factor), which keeps the
+            turning radius instead of distorting it as per-wheel clipping would.
+        target: ``current`` uses q_r(k) with v_r(k), omega_r(k) (the law as published,
+            sampled; with the forward-difference reference zero error stays zero);
+            ``next`` uses q_r(k+1), as the neural controller does. See the docs for the
+            comparison that chose ``current``.
+    """
+
+    name = "kanayama"
+
+    def __init__(self, K_x: float = 5.0, K_theta: float = 8.0, K_y: float | None = None,
+                 L: float = 0.306, v_max: float | None = None, target: str = "current",
+                 name: str | None = None):
+        p = "controller.tracker."
+        self.K_x = _finite(p + "K_x", K_x, minimum=0.0)
+        self.K_theta = _finite(p + "K_theta", K_theta, minimum=0.0)
+        self.K_y = (self.K_theta ** 2 / 4.0 if K_y is None
+                    else _finite(p + "K_y", K_y, minimum=0.0))
+        self.L = _finite(p + "L", L, minimum=0.0, strict=True)
+        self.v_max = _finite(p + "v_max", v_max, minimum=0.0, strict=True, allow_none=True)
+        if target not in KANAYAMA_TARGETS:
+            raise ConfigError(f"controller.tracker.target must be one of {KANAYAMA_TARGETS}, "
+                              f"got {target!r}")
+        self.target = target
+        if name is not None:
+            self.name = name
+
+    def act(self, k: int, q: torch.Tensor, ref: Reference) -> torch.Tensor:
+        qe = ref.q_ext
+        j = min(k + (1 if self.target == "next" else 0), qe.shape[0] - 1)
+        i = min(k, ref.v.shape[0] - 1)
+        q_r = qe[j].to(q)
+        v_r, w_r = ref.v[i].to(q), ref.omega[i].to(q)
+        e = robot_frame_error(q_r, q)
+        ex, ey, eth = e[..., 0], e[..., 1], e[..., 2]
+        v = v_r * torch.cos(eth) + self.K_x * ex
+        w = w_r + v_r * (self.K_y * ey + self.K_theta * torch.sin(eth))
+        u = body_to_wheels(torch.stack((v, w), dim=-1), self.L)
+        if self.v_max is not None:
+            peak = u.abs().amax(dim=-1, keepdim=True)
+            u = u * torch.clamp(self.v_max / peak.clamp_min(1e-300), max=1.0)
+            u = u.clamp(-self.v_max, self.v_max)  # exact bound despite rounding
+        return u
+
+
+# ------------------------------------------------------------------------------- NMPC
+class NMPC(TrackingController):
+    """Nonlinear MPC on the nominal Euler kinematics, one CasADi solver built once.
+
+    At sample k, from the measured pose q(k), it chooses wheel speeds u(k..k+H-1) by
+    minimising over the predicted poses q(k+1..k+H) of ``q(k+1) = q(k) + Ts f(q, u)``::
+
+        sum_j  w_pos |p_r(k+j) - p(k+j)|^2 + w_theta wrap(theta_r - theta)^2   (x w_terminal at j = H)
+             + w_u |u(k+j-1) - u_ff(k+j-1)|^2 + w_du |u(k+j-1) - u(k+j-2)|^2
+
+    subject to |V_R|, |V_L| <= v_max, and applies the first move. ``u_ff`` are the
+    reference's feedforward wheel speeds (so the effort term penalises deviation from
+    the nominal motion; on the reference with w_du = 0 the feedforward costs exactly
+    zero); u(k-1) is the
+    command applied at the previous sample (zero before k = 0: the robot starts at rest).
+    The position error is world-frame (its norm equals the robot-frame one). Reference
+    samples past the end of ``ref.q_ext`` are held at the last one.
+
+    Each solve is warm-started from the previous solution shifted by one step (last move
+    repeated). A solve whose status is not success counts in ``failures`` and the
+    controller applies the shifted previous solution instead (at k = 0: the feedforward
+    clipped to the bound); it never returns NaN. ``solve_times`` holds the wall time of
+    every solve (one entry per robot per sample; ``solve_cpu_times`` the same in thread CPU
+    time, which leaves out time the OS scheduled other work). Batches are solved robot
+    by robot, each with its own warm start.
+
+    Args:
+        horizon: H >= 1 steps.
+        L, Ts: nominal model (must match the reference's Ts).
+        v_max: wheel-speed bound (m/s), ``None`` = unbounded.
+        w_pos, w_theta, w_terminal, w_u, w_du: cost weights (>= 0).
+        solver: ``sqp_qrqp`` (default: CasADi ``sqpmethod``, exact Hessian made positive
+            definite by eigenvalue clipping, CasADi's active-set ``qrqp`` for the QPs),
+            ``sqp_qpoases``, ``sqp_osqp`` (the same SQP with another QP solver) or
+            ``ipopt`` (interior point). The docs give the measurements behind the default.
+        max_iter: iteration cap of the solver (SQP iterations or IPOPT iterations).
+        tol: IPOPT tolerance (ignored by the SQP solvers, which use their own).
+    """
+
+    name = "nmpc"
+
+    def __init__(self, horizon: int = 8, L: float = 0.306, Ts: float = 0.1,
+                 v_max: float | None = None, w_pos: float = 1.0, w_theta: float = 1.0,
+                 w_terminal: float = 1.0, w_u: float = 1e-3, w_du: float = 1e-3,
+                 solver: str = "sqp_qrqp", max_iter: int = 100, tol: float = 1e-8,
+                 name: str | None = None):
+        p = "controller.tracker."
+        if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1:
+            raise ConfigError(f"{p}horizon must be an integer >= 1, got {horizon!r}")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 1:
+            raise ConfigError(f"{p}max_iter must be an integer >= 1, got {max_iter!r}")
+        if solver not in NMPC_SOLVERS:
+            raise ConfigError(f"{p}solver must be one of {NMPC_SOLVERS}, got {solver!r}")
+        self.H = int(horizon)
+        self.L = _finite(p + "L", L, minimum=0.0, strict=True)
+        self.Ts = _finite(p + "Ts", Ts, minimum=0.0, strict=True)
+        self.v_max = _finite(p + "v_max", v_max, minimum=0.0, strict=True, allow_none=True)
+        self.w = {k: _finite(p + k, v, minimum=0.0) for k, v in
+                  dict(w_pos=w_pos, w_theta=w_theta, w_terminal=w_terminal, w_u=w_u,
+                       w_du=w_du).items()}
+        self.solver_name, self.max_iter = solver, int(max_iter)
+        self.tol = _finite(p + "tol", tol, minimum=0.0, strict=True)
+        if name is not None:
+            self.name = name
+        self.solve_times: list[float] = []
+        self.solve_cpu_times: list[float] = []
+        self._build()
+
+    # -- the one solver ----------------------------------------------------------------
+    def _build(self) -> None:
+        try:
+            import casadi as ca
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            raise ImportError("controller=nmpc needs CasADi: pip install casadi==3.8.2") from exc
+        H, L, Ts, w = self.H, self.L, self.Ts, self.w
+        U = ca.SX.sym("U", 2, H)
+        q0 = ca.SX.sym("q0", 3)
+        q_ref = ca.SX.sym("q_ref", 3, H)      # q_r(k+1 .. k+H)
+        u_ff = ca.SX.sym("u_ff", 2, H)        # feedforward u(k .. k+H-1)
+        u_last = ca.SX.sym("u_last", 2)       # command applied at k-1
+        q, u_prev, J = q0, u_last, 0
+        for j in range(H):
+            u = U[:, j]
+            v, om = (u[0] + u[1]) / 2, (u[0] - u[1]) / L
+            q = q + Ts * ca.vertcat(v * ca.cos(q[2]), v * ca.sin(q[2]), om)
+            d = q_ref[:, j] - q
+            dth = ca.atan2(ca.sin(d[2]), ca.cos(d[2]))
+            scale = w["w_terminal"] if j == H - 1 else 1.0
+            J += scale * (w["w_pos"] * (d[0] ** 2 + d[1] ** 2) + w["w_theta"] * dth ** 2)
+            J += w["w_u"] * ca.sumsqr(u - u_ff[:, j]) + w["w_du"] * ca.sumsqr(u - u_prev)
+            u_prev = u
+        P = ca.vertcat(q0, ca.vec(q_ref), ca.vec(u_ff), u_last)
+        nlp = {"x": ca.vec(U), "p": P, "f": J}
+        if self.solver_name == "ipopt":
+            opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes",
+                    "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol,
+                    "error_on_fail": False}
+            self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        else:
+            qp = self.solver_name.split("_", 1)[1]
+            qp_opts = {"qpoases": {"printLevel": "none"},
+                       "osqp": {"osqp": {"verbose": False}},
+                       "qrqp": {"print_iter": False, "print_header": False,
+                                "print_info": False}}[qp]
+            qp_opts["error_on_fail"] = False
+            opts = {"qpsol": qp, "qpsol_options": qp_opts, "print_header": False,
+                    "print_iteration": False, "print_status": False, "print_time": False,
+                    "max_iter": self.max_iter, "convexify_strategy": "eigen-clip",
+                    "error_on_fail": False}
+            self._solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
+        bound = math.inf if self.v_max is None else self.v_max
+        self._lbx = np.full(2 * H, -bound)
+        self._ubx = np.full(2 * H, bound)
+
+    # -- interface ---------------------------------------------------------------------
+    def reset(self, q0: torch.Tensor, ref: Reference) -> None:
+        super().reset(q0, ref)
+        if abs(ref.Ts - self.Ts) > 1e-12:
+            raise ConfigError(f"controller.tracker.Ts={self.Ts} does not match the reference's "
+                              f"sample time {ref.Ts}")
+        self.solve_times, self.solve_cpu_times = [], []
+        self._ref_q = ref.q_ext.detach().cpu().double().numpy()
+        self._ref_u = _feedforward(ref, self.L).detach().cpu().double().numpy()
+        n = int(np.prod(q0.shape[:-1])) if q0.dim() > 1 else 1
+        guess = self._clip(self._window(self._ref_u, 0, self.H))       # (H, 2)
+        self._U = np.repeat(guess[None], n, axis=0)                       # warm starts (B, H, 2)
+        self._u_last = np.zeros((n, 2))
+
+    def act(self, k: int, q: torch.Tensor, ref: Reference) -> torch.Tensor:
+        qb = q.detach().cpu().double().numpy().reshape(-1, 3)
+        if qb.shape[0] != self._U.shape[0]:
+            raise ValueError(f"NMPC was reset for {self._U.shape[0]} robots, got {qb.shape[0]}")
+        q_ref = self._window(self._ref_q, k + 1, self.H)
+        u_ff = self._window(self._ref_u, k, self.H)
+        out = np.empty((qb.shape[0], 2))
+        for b in range(qb.shape[0]):
+            out[b] = self._solve_one(b, qb[b], q_ref, u_ff)
+        self._u_last = out.copy()
+        return torch.as_tensor(out, dtype=q.dtype, device=q.device).reshape(q.shape[:-1] + (2,))
+
+    # -- helpers -----------------------------------------------------------------------
+    @staticmethod
+    def _window(a: np.ndarray, start: int, n: int) -> np.ndarray:
+        idx = np.minimum(np.arange(start, start + n), a.shape[0] - 1)
+        return a[idx]
+
+    def _clip(self, u: np.ndarray) -> np.ndarray:
+        return u if self.v_max is None else np.clip(u, -self.v_max, self.v_max)
+
+    def _solve_one(self, b: int, q: np.ndarray, q_ref: np.ndarray, u_ff: np.ndarray) -> np.ndarray:
+        p = np.concatenate((q, q_ref.reshape(-1), u_ff.reshape(-1), self._u_last[b]))
+        x0 = self._U[b].reshape(-1)  # (H, 2) row-major == vec of the (2, H) matrix
+        t, c = time.perf_counter(), time.thread_time()
+        try:
+            sol = self._solver(x0=x0, p=p, lbx=self._lbx, ubx=self._ubx)
+            U = np.asarray(sol["x"], dtype=float).reshape(self.H, 2)
+            ok = bool(self._solver.stats().get("success", False)) and np.isfinite(U).all()
+        except RuntimeError:  # a solver that throws counts as a failed solve
+            U, ok = None, False
+        self.solve_times.append(time.perf_counter() - t)
+        self.solve_cpu_times.append(time.thread_time() - c)
+        shifted = lambda M: np.concatenate((M[1:], M[-1:]), axis=0)
+        if ok:
+            U = self._clip(U)
+            u = U[0].copy()
+        else:
+            self.failures += 1
+            U = self._U[b]     # the warm start, i.e. the previous solution shifted once
+            u = U[0].copy()
+        self._U[b] = shifted(U)
+        return u
+
+
+# ------------------------------------------------------------------- closed-loop runs
+def _lemniscate_setup(n_steps: int = 100):
+    """The paper's robot, reference and start pose (one period = 100 samples)."""
+    from .trajectories import Lemniscate
+
+    plant = Unicycle(L=0.306, Ts=0.1)
+    traj = Lemniscate()
+    ref = traj.reference(n_steps, plant.Ts)
+    q0 = torch.tensor(traj.start_pose(), dtype=torch.float64)
+    return plant, ref, q0
+
+
+def _run(tracker: TrackingController, plant: Unicycle, ref: Reference, q0: torch.Tensor):
+    """One nominal closed-loop run through :func:`mobile_nn.evaluation.run_episode` (no
+    noise, saturation, disturbance or mismatch); returns (episode, tracking metrics)."""
+    from .evaluation import run_episode
+    from .metrics import tracking_metrics
+    from .scenarios import Scenario
+
+    with torch.no_grad():
+        ep = run_episode(tracker, plant, ref, q0, Scenario())
+    m = tracking_metrics(torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q), torch.as_tensor(ep.u))
+    return ep, m
+
+
+def _main(argv=None) -> None:  # pragma: no cover - a report script
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Classical baselines on the paper's lemniscate "
+                                             "from the paper's start pose.")
+    ap.add_argument("--steps", type=int, default=100, help="samples (100 = one period)")
+    ap.add_argument("--horizons", type=int, nargs="+", default=[8])
+    ap.add_argument("--solvers", nargs="+", default=["sqp_qrqp"], choices=NMPC_SOLVERS)
+    ap.add_argument("--v-max", type=float, nargs="*", default=[2.0, 0.8],
+                    help="wheel-speed bounds (m/s) to run both controllers at, besides unbounded")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="NMPC runs per setting; solve-time statistics pool all of them")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    plant, ref, q0 = _lemniscate_setup(args.steps)
+
+    def report(label, make, repeats=1):
+        walls, cpus = [], []
+        for _ in range(repeats):
+            tr = make()
+            ep, m = _run(tr, plant, ref, q0)
+            walls += getattr(tr, "solve_times", [])
+            cpus += getattr(tr, "solve_cpu_times", [])
+        line = (f"{label:<32} mse={m['mse']:.4e} pos_rmse={m['position_rmse']:.4e} "
+                f"max|u|={float(np.abs(ep.u).max()):.3f} step_ms={1e3 * ep.compute_time_s / len(ep.u):.3f}")
+        if walls:
+            w, c = np.asarray(walls) * 1e3, np.asarray(cpus) * 1e3
+            line += (f" solve_ms(wall) median={np.median(w):.3f} p95={np.percentile(w, 95):.3f}"
+                     f" max={w.max():.2f} | (cpu) median={np.median(c):.3f}"
+                     f" p95={np.percentile(c, 95):.3f} failures={tr.failures}")
+        print(line, flush=True)
+
+    report("feedforward only", lambda: Kanayama(K_x=0.0, K_theta=0.0))
+    for vm in [None, *args.v_max]:
+        report(f"kanayama v_max={vm}", lambda: Kanayama(v_max=vm))
+        for s in args.solvers:
+            for h in args.horizons:
+                report(f"nmpc {s} H={h} v_max={vm}",
+                       lambda: NMPC(horizon=h, v_max=vm, solver=s), args.repeats)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _main()

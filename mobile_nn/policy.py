@@ -1,0 +1,619 @@
+"""Trained controllers outside the trainer: load a run directory, step it, export it.
+
+``load_policy(run_dir)`` rebuilds the controller (and the predictor) from the checkpoint
+metadata alone, with no Hydra, and returns a :class:`Policy`: ``reset(q0)`` then, once per
+control sample, ``step(pose, t) -> (VR, VL)``. The policy keeps the previous control, the
+predictor's context state and, with ``adapt=True``, goes on adapting the controller online
+through the frozen predictor (the :class:`~mobile_nn.tracking.NeuralTracker` rule).
+
+:func:`export_torchscript` and :func:`export_onnx` write the controller, features and MLP
+fused into one graph ``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)``, plus the predictor's
+step, for use without this package (``scripts/export.py`` is the command line).
+"""
+from __future__ import annotations
+
+import copy
+import importlib
+import io
+import json
+import math
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from .checkpoint import atomic_write_bytes, load_checkpoint, load_into
+from .errors import CheckpointError
+from .models.base import Controller, Predictor
+from .models.elman import ModifiedElman
+from .models.mlp import MLPController
+from .robot import Unicycle
+from .scaling import Scaling
+from .tracking import NeuralTracker
+from .trajectories import TRAJECTORIES, Reference, Trajectory
+from . import trajectories as _trajectories
+
+__all__ = ["Policy", "load_policy", "load_models", "build_trajectory", "ControllerGraph",
+           "export_torchscript", "export_onnx", "EXPORT_FORMATS", "INPUT_NAMES", "PREDICTOR_INPUT_NAMES"]
+
+EXPORT_FORMATS = ("torchscript", "onnx")
+#: inputs of the exported controller graph, in order
+INPUT_NAMES = ("pose", "q_ref1", "q_ref2", "u_prev")
+#: inputs and outputs of the exported predictor step
+PREDICTOR_INPUT_NAMES = ("u", "q_in", "hco", "h")
+PREDICTOR_OUTPUT_NAMES = ("q_next", "hco_next", "h_next")
+#: bumped when the layout of exported files changes
+EXPORT_VERSION = 1
+_SCALING_KEYS = ("u_centre", "u_scale", "q_centre", "q_scale", "d_scale")
+
+
+# ---------------------------------------------------------------------------- building
+def _meta(payload: dict, path: Path, key: str, kind: str):
+    md = payload.get("metadata") or {}
+    if key not in md:
+        raise CheckpointError(f"{path}: metadata has no {key!r} (a {kind} checkpoint from another version?)")
+    return md[key]
+
+
+def _scaling(payload: dict, path: Path) -> Scaling:
+    sc = _meta(payload, path, "scaling", "mobile-nn")
+    if not isinstance(sc, dict) or any(k not in sc for k in _SCALING_KEYS):
+        raise CheckpointError(f"{path}: metadata 'scaling' must hold {', '.join(_SCALING_KEYS)}")
+    return Scaling(**{k: sc[k] for k in _SCALING_KEYS})
+
+
+def _dtype(payload: dict, path: Path, key: str) -> torch.dtype:
+    t = payload["state_dict"].get(key)
+    if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+        raise CheckpointError(f"{path} does not fit the model: no floating-point tensor {key!r}")
+    return t.dtype
+
+
+def _build(cls, path: Path, payload: dict, **kw):
+    try:
+        model = cls(**kw)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: metadata does not describe a usable model ({e})") from None
+    load_into(model, payload, path)
+    model.eval()
+    return model
+
+
+def build_controller(payload: dict, path: str | Path = "controller.pt") -> Controller:
+    """An :class:`MLPController` rebuilt from a loaded checkpoint (sizes from its metadata)."""
+    path = Path(path)
+    kind = _meta(payload, path, "kind", "controller")
+    if kind != "mlp":
+        raise CheckpointError(f"{path}: controller kind {kind!r} is not supported (known: mlp)")
+    md = payload["metadata"]
+    return _build(MLPController, path, payload, scaling=_scaling(payload, path),
+                  hidden=_meta(payload, path, "hidden", "controller"),
+                  inputs=_meta(payload, path, "inputs", "controller"),
+                  activation=md.get("activation", "bipolar"), dtype=_dtype(payload, path, "V"),
+                  name=md.get("name", "mlp"))
+
+
+def build_predictor(payload: dict, path: str | Path = "predictor.pt") -> Predictor:
+    """A :class:`ModifiedElman` rebuilt from a loaded checkpoint (alpha, beta come with the weights)."""
+    path = Path(path)
+    kind = _meta(payload, path, "kind", "predictor")
+    if kind != "elman":
+        raise CheckpointError(f"{path}: predictor kind {kind!r} is not supported (known: elman)")
+    md = payload["metadata"]
+    return _build(ModifiedElman, path, payload, scaling=_scaling(payload, path),
+                  hidden=_meta(payload, path, "hidden", "predictor"),
+                  activation=md.get("activation", "bipolar"), target=md.get("target", "increment"),
+                  features=md.get("features", "pose"), dtype=_dtype(payload, path, "VH"),
+                  name=md.get("name", "elman"))
+
+
+def _read_config(run_dir: Path) -> dict:
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        path = run_dir / ".hydra" / "config.yaml"
+    if not path.is_file():
+        raise CheckpointError(f"{run_dir} has no config.yaml (is it a run directory of scripts/train.py?)")
+    import yaml
+
+    try:
+        cfg = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"cannot read {path}: {first}") from None
+    if not isinstance(cfg, dict):
+        raise CheckpointError(f"{path} is not a config mapping")
+    return cfg
+
+
+def _robot_from_config(cfg: dict, run_dir: Path) -> Unicycle:
+    r = cfg.get("robot")
+    if not isinstance(r, dict) or "Ts" not in r:
+        raise CheckpointError(f"{run_dir}/config.yaml has no robot.Ts")
+    try:
+        return Unicycle(L=float(r.get("L", 0.306)), Ts=float(r["Ts"]))
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{run_dir}/config.yaml: {e}") from None
+
+
+def load_models(run_dir: str | Path, need_predictor: bool = False):
+    """``(controller, predictor or None, config dict)`` of a run directory."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"run directory not found: {run_dir}")
+    cpath = run_dir / "controller.pt"
+    controller = build_controller(load_checkpoint(cpath), cpath)
+    ppath = run_dir / "predictor.pt"
+    predictor = None
+    if ppath.is_file() or need_predictor:
+        predictor = build_predictor(load_checkpoint(ppath), ppath)
+        if predictor.scaling != controller.scaling:
+            raise CheckpointError(f"{run_dir}: controller.pt and predictor.pt have different scalings "
+                                  "(they come from different runs)")
+    return controller, predictor, _read_config(run_dir)
+
+
+def _class_path(cls) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def build_trajectory(spec) -> Trajectory:
+    """A trajectory from a registry name, a config section or a trajectory object.
+
+    A config section (a run's ``trajectory``) names its class with ``_target_``: a class
+    in the registry (:mod:`mobile_nn.trajectories`) is used directly, a Trajectory class
+    in another ``mobile_nn`` module is imported; the other keys are its parameters. A
+    section with ``name`` instead is looked up in the registry by that name.
+    """
+    if isinstance(spec, Trajectory):
+        return spec
+    if isinstance(spec, str):
+        return _trajectories.get(spec)
+    if not isinstance(spec, dict):
+        raise ValueError(f"trajectory must be a name, a config mapping or a Trajectory, got {type(spec).__name__}")
+    params = {k: v for k, v in spec.items() if not str(k).startswith("_")}
+    target = spec.get("_target_")
+    if target is None:
+        name = params.pop("name", None)
+        if name is None:
+            raise ValueError("a trajectory mapping needs '_target_' (a class path) or 'name' (a registry name)")
+        return _trajectories.get(name, **params)
+    by_path = {_class_path(c): c for c in TRAJECTORIES.values()}
+    cls = by_path.get(target)
+    if cls is None:
+        mod, _, attr = str(target).rpartition(".")
+        if not mod.startswith("mobile_nn."):
+            raise ValueError(f"trajectory class {target!r} is not in the registry ({', '.join(_trajectories.names())}); "
+                             "pass trajectory= to load_policy")
+        try:
+            cls = getattr(importlib.import_module(mod), attr)
+        except (ImportError, AttributeError):
+            raise ValueError(f"trajectory class {target!r} not found; known: {', '.join(_trajectories.names())}") from None
+        if not (isinstance(cls, type) and issubclass(cls, Trajectory)):
+            raise ValueError(f"{target!r} is not a Trajectory class")
+    try:
+        return cls(**params)
+    except TypeError as e:
+        raise ValueError(f"trajectory {target}: {e}") from None
+
+
+# ---------------------------------------------------------------------------- the policy
+class Policy:
+    """A trained controller stepped one control sample at a time, on a robot or in a sim.
+
+    Sample k of the reference is ``round(t / Ts)``; at sample k the controller sees the
+    measured pose q(k), the reference poses q_r(k+1), q_r(k+2) and its own previous
+    command, and returns the wheel speeds (VR, VL) in m/s to hold until the next sample.
+
+    Args:
+        controller: a trained controller (features + forward).
+        predictor: the frozen predictor (needed for ``adapt=True`` only).
+        Ts: control sample time in seconds (the one the controller was trained at).
+        trajectory: a :class:`~mobile_nn.trajectories.Trajectory`, a registry name, a
+            config mapping, or a fixed :class:`~mobile_nn.trajectories.Reference`. A
+            trajectory is sampled as far ahead as ``t`` asks; a Reference ends where it ends.
+        L: wheel base in metres (informational; kept for exports and simulation).
+        adapt, adapt_lr, adapt_optimizer, frame: online adaptation, as in
+            :class:`~mobile_nn.tracking.NeuralTracker`.
+    """
+
+    def __init__(self, controller: Controller, predictor: Predictor | None = None, *, Ts: float,
+                 trajectory=None, L: float = 0.306, adapt: bool = False, adapt_lr: float = 0.01,
+                 adapt_optimizer: str = "sgd", frame: str = "exact", config: dict | None = None,
+                 run_dir: str | Path | None = None):
+        if not (isinstance(Ts, (int, float)) and math.isfinite(Ts) and Ts > 0):
+            raise ValueError(f"Ts must be a positive finite number, got {Ts!r}")
+        if not (isinstance(adapt_lr, (int, float)) and math.isfinite(adapt_lr) and adapt_lr > 0):
+            raise ValueError(f"adapt_lr must be a positive finite number, got {adapt_lr!r}")
+        if adapt_optimizer not in ("sgd", "adam"):
+            raise ValueError(f"adapt_optimizer must be 'sgd' or 'adam', got {adapt_optimizer!r}")
+        if frame not in ("exact", "literal"):
+            raise ValueError(f"frame must be 'exact' or 'literal', got {frame!r}")
+        if adapt and predictor is None:
+            raise ValueError("adapt=True needs the predictor (predictor.pt)")
+        self.controller, self.predictor = controller, predictor
+        self.Ts, self.L = float(Ts), float(L)
+        self.dtype = next(controller.parameters()).dtype
+        self.config, self.run_dir = config or {}, None if run_dir is None else Path(run_dir)
+        if trajectory is None:
+            trajectory = "lemniscate"
+        if isinstance(trajectory, Reference):
+            if abs(trajectory.Ts - self.Ts) > 1e-12 * max(1.0, self.Ts):
+                raise ValueError(f"the reference is sampled at Ts={trajectory.Ts}, the controller at Ts={self.Ts}")
+            self.trajectory = None
+            self._ref = Reference(trajectory.t, trajectory.q_ext.to(self.dtype), trajectory.v.to(self.dtype),
+                                  trajectory.omega.to(self.dtype), trajectory.Ts, trajectory.period_steps)
+        else:
+            self.trajectory = build_trajectory(trajectory)
+            self._ref = self.trajectory.reference(max(1, int(round(self.trajectory.period / self.Ts))), self.Ts,
+                                                  dtype=self.dtype)
+        self.adapt = bool(adapt)
+        self.tracker = NeuralTracker(controller, predictor, adapt=self.adapt, adapt_lr=float(adapt_lr),
+                                     adapt_optimizer=adapt_optimizer, frame=frame)
+        self._batch: tuple[int, ...] | None = None
+        self._last: tuple[int, torch.Tensor] | None = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def reference(self) -> Reference:
+        """The sampled reference (grows as later times are asked for)."""
+        return self._ref
+
+    @property
+    def start_pose(self) -> list[float]:
+        """Where the run's robot started: the trajectory's ``start_pose()``."""
+        if self.trajectory is not None:
+            return self.trajectory.start_pose()
+        return self._ref.q[0].tolist()
+
+    @property
+    def u_prev(self) -> torch.Tensor | None:
+        """The last command (the controller's u(k-1) input at the next step)."""
+        return getattr(self.tracker, "u_prev", None)
+
+    @property
+    def state(self):
+        """The predictor's context state (carried from step to step while adapting)."""
+        return getattr(self.tracker, "state", None)
+
+    @property
+    def k(self) -> int | None:
+        """The sample of the last step (None before the first)."""
+        return None if self._last is None else self._last[0]
+
+    def sample(self, t: float) -> int:
+        """k = round(t / Ts), checked."""
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            raise ValueError(f"t must be a number of seconds, got {t!r}") from None
+        if not math.isfinite(t) or t < -0.5 * self.Ts:
+            raise ValueError(f"t must be a finite time >= 0 s, got {t!r}")
+        return int(round(t / self.Ts))
+
+    # ------------------------------------------------------------------ stepping
+    def reset(self, q0=None) -> None:
+        """Start a run: from ``q0`` (3,) for one robot or (B, 3) for a batch (default: the
+        trajectory's start pose). Clears the previous control and the predictor's state
+        and, when adapting, restores the trained weights."""
+        q = torch.as_tensor(self.start_pose if q0 is None else q0, dtype=self.dtype)
+        if q.dim() not in (1, 2) or q.shape[-1] != 3:
+            raise ValueError(f"q0 must have shape (3,) or (B, 3), got {tuple(q.shape)}")
+        self.tracker.reset(q, self._ref)
+        self._batch = tuple(q.shape[:-1])
+        self._last = None
+
+    def step(self, pose, t: float) -> tuple[float, float]:
+        """Wheel speeds (VR, VL) in m/s for one robot at measured ``pose`` (x, y, theta)
+        and time ``t`` (s) since the start of the reference."""
+        q = self._pose(pose, (3,), "pose")
+        u = self._step(q, t)
+        return float(u[0]), float(u[1])
+
+    def step_batch(self, poses, t: float):
+        """(B, 2) wheel speeds for (B, 3) poses at one time ``t``; a tensor in gives a
+        tensor out (in its dtype), anything else an ndarray."""
+        q = self._pose(poses, None, "poses")
+        u = self._step(q, t)
+        if isinstance(poses, torch.Tensor):
+            return u.to(poses.dtype if poses.is_floating_point() else self.dtype)
+        return u.numpy().copy()
+
+    def _pose(self, pose, shape, what) -> torch.Tensor:
+        try:
+            q = torch.as_tensor(pose, dtype=self.dtype)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"{what} must be numbers, got {type(pose).__name__}") from None
+        if shape is not None:
+            if tuple(q.shape) != shape:
+                raise ValueError(f"{what} must have shape {shape} (x, y, theta), got {tuple(q.shape)}"
+                                 + ("; use step_batch for a batch" if q.dim() == 2 else ""))
+        elif q.dim() != 2 or q.shape[-1] != 3:
+            raise ValueError(f"{what} must have shape (B, 3), got {tuple(q.shape)}; use step for one robot")
+        if not bool(torch.isfinite(q).all()):
+            raise ValueError(f"{what} must be finite, got {q.tolist()}")
+        return q
+
+    def _step(self, q: torch.Tensor, t: float) -> torch.Tensor:
+        k = self.sample(t)
+        batch = tuple(q.shape[:-1])
+        if self._batch is None:
+            self.reset(q)
+        elif batch != self._batch:
+            raise ValueError(f"reset() was for a batch of shape {self._batch}, this step has {batch}; "
+                             "call reset with the new poses first")
+        self._cover(k + 2)
+        ref = self._ref
+        if self.adapt and self._last is not None:
+            k_prev, q_prev = self._last
+            self.tracker.observe(k_prev, q_prev, self.tracker.u_prev, q, ref)
+        u = self.tracker.act(k, q, ref)
+        self._last = (k, q)
+        return u
+
+    def _cover(self, k: int) -> None:
+        """Make the reference hold sample k (sampling a longer one from the trajectory)."""
+        have = self._ref.q_ext.shape[0]
+        if k < have:
+            return
+        if self.trajectory is None:
+            raise ValueError(f"t={(k - 2) * self.Ts:g} s is past the end of the given reference "
+                             f"({self._ref.n_steps * self.Ts:g} s); pass a trajectory to follow it for longer")
+        n = self._ref.n_steps
+        while n + 8 < k + 1:  # reference() adds 8 samples of lookahead
+            n *= 2
+        self._ref = self.trajectory.reference(n, self.Ts, dtype=self.dtype)
+
+    def __repr__(self):
+        traj = self.trajectory.name if self.trajectory is not None else "reference"
+        return (f"Policy(controller={self.controller.metadata().get('name')}, trajectory={traj}, "
+                f"Ts={self.Ts}, adapt={self.adapt})")
+
+
+def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None = None, *,
+                trajectory=None, adapt_optimizer: str = "sgd", frame: str | None = None) -> Policy:
+    """A :class:`Policy` from a run directory of ``scripts/train.py``.
+
+    Args:
+        run_dir: holds controller.pt, predictor.pt and config.yaml.
+        adapt: keep adapting the controller online through the frozen predictor.
+        adapt_lr: learning rate of the online rule (default 0.01, SGD as in the paper).
+        trajectory: what to follow instead of the run's own trajectory: a Trajectory,
+            a registry name, a config mapping, or a fixed Reference.
+        adapt_optimizer: ``sgd`` or ``adam``.
+        frame: gradient form, ``exact`` or ``literal`` (default: the run's controller.frame).
+    Raises:
+        CheckpointError: missing run directory, files, or checkpoints that do not fit.
+        ValueError: bad arguments, or a trajectory that cannot be rebuilt.
+    """
+    run_dir = Path(run_dir)
+    controller, predictor, cfg = load_models(run_dir, need_predictor=bool(adapt))
+    robot = _robot_from_config(cfg, run_dir)
+    if trajectory is None:
+        trajectory = cfg.get("trajectory")
+        if trajectory is None:
+            raise CheckpointError(f"{run_dir}/config.yaml has no trajectory section; pass trajectory=")
+    ccfg = cfg.get("controller") if isinstance(cfg.get("controller"), dict) else {}
+    return Policy(controller, predictor, Ts=robot.Ts, L=robot.L, trajectory=trajectory, adapt=adapt,
+                  adapt_lr=0.01 if adapt_lr is None else adapt_lr, adapt_optimizer=adapt_optimizer,
+                  frame=frame or ccfg.get("frame", "exact"), config=cfg, run_dir=run_dir)
+
+
+# ---------------------------------------------------------------------------- export
+class ControllerGraph(nn.Module):
+    """Features and MLP fused: ``forward(pose, q_ref1, q_ref2, u_prev) -> (B, 2)`` wheel
+    speeds (m/s); ``predict(u, q_in, hco, h) -> (q_next, hco_next, h_next)`` is one step of
+    the Elman predictor (state starts at zeros (B, hidden))."""
+
+    def __init__(self, controller: Controller, predictor: Predictor | None = None):
+        super().__init__()
+        self.controller = controller
+        self.predictor = predictor
+
+    def forward(self, pose, q_ref1, q_ref2, u_prev):
+        c = self.controller
+        return c(c.features(pose, q_ref1, q_ref2, u_prev))
+
+    def predict(self, u, q_in, hco, h):
+        q_next, (hco_next, h_next) = self.predictor.step(u, q_in, (hco, h))
+        return q_next, hco_next, h_next
+
+
+def _export_copy(policy: Policy, dtype: torch.dtype | None, with_predictor: bool) -> ControllerGraph:
+    dtype = dtype or policy.dtype
+    c = copy.deepcopy(policy.controller).to(dtype).eval()
+    p = None
+    if with_predictor and policy.predictor is not None:
+        p = copy.deepcopy(policy.predictor).to(dtype).eval()
+    for m in (c, p):
+        if m is not None:
+            for par in m.parameters():
+                par.requires_grad_(False)
+    return ControllerGraph(c, p).eval()
+
+
+def _examples(graph: ControllerGraph, batch: int, seed: int = 0):
+    dtype = next(graph.controller.parameters()).dtype
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn(*s, generator=g, dtype=dtype)
+    ctrl = (r(batch, 3), r(batch, 3), r(batch, 3), r(batch, 2))
+    pred = None
+    if graph.predictor is not None:
+        H = graph.predictor.hidden
+        pred = (r(batch, 2), r(batch, 3), r(batch, H), torch.tanh(r(batch, H)))
+    return ctrl, pred
+
+
+def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[str, Any]:
+    """What a consumer of an exported file needs besides the graph."""
+    dtype = str(next(graph.controller.parameters()).dtype).replace("torch.", "")
+    md = {"format": fmt, "export_version": EXPORT_VERSION, "dtype": dtype, "Ts": policy.Ts, "L": policy.L,
+          "inputs": list(INPUT_NAMES), "outputs": ["u"], "controller": graph.controller.metadata(),
+          "controller_inputs_meaning": {"pose": "(B,3) measured x, y, theta at sample k",
+                                        "q_ref1": "(B,3) reference pose at k+1", "q_ref2": "(B,3) at k+2",
+                                        "u_prev": "(B,2) last command VR, VL (zeros at k=0)",
+                                        "u": "(B,2) wheel speeds VR, VL in m/s"},
+          "trajectory": policy.config.get("trajectory") if policy.config else None}
+    if graph.predictor is not None:
+        md["predictor"] = graph.predictor.metadata()
+        md["predictor_inputs"] = list(PREDICTOR_INPUT_NAMES)
+        md["predictor_outputs"] = list(PREDICTOR_OUTPUT_NAMES)
+    return md
+
+
+def _check_graph(run, graph: ControllerGraph, what: str) -> None:
+    """Compare an exported graph with the eager module on fresh inputs of another batch size."""
+    tol = 1e-9 if next(graph.controller.parameters()).dtype == torch.float64 else 1e-4
+    ctrl, pred = _examples(graph, 5, seed=1)
+    with torch.no_grad():
+        want = graph(*ctrl).numpy()
+        got = np.asarray(run("forward", ctrl))
+        err = float(np.abs(got - want).max())
+        if not err <= tol:
+            raise RuntimeError(f"exported {what} controller differs from the PyTorch one by {err:.3g}")
+        if pred is not None:
+            want = [w.numpy() for w in graph.predict(*pred)]
+            got = run("predict", pred)
+            err = max(float(np.abs(np.asarray(a) - b).max()) for a, b in zip(got, want))
+            if not err <= tol:
+                raise RuntimeError(f"exported {what} predictor differs from the PyTorch one by {err:.3g}")
+
+
+def export_torchscript(policy: Policy, path: str | Path, dtype: torch.dtype | None = None,
+                       predictor: bool = True) -> list[Path]:
+    """One TorchScript file: ``forward`` = the fused controller and, if the run has a
+    predictor, ``predict`` = its step; metadata as the extra file ``mobile_nn.json``
+    (``torch.jit.load(path, _extra_files={"mobile_nn.json": ""})``). Batched inputs (B, n)."""
+    graph = _export_copy(policy, dtype, predictor)
+    ctrl, pred = _examples(graph, 2)
+    inputs = {"forward": ctrl}
+    if pred is not None:
+        inputs["predict"] = pred
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        traced = torch.jit.trace_module(graph, inputs, check_trace=True)
+
+    def run(method, args):
+        out = getattr(traced, method)(*args)
+        return out.numpy() if isinstance(out, torch.Tensor) else [o.numpy() for o in out]
+
+    _check_graph(run, graph, "TorchScript")
+    md = export_metadata(policy, graph, "torchscript")
+    buf = io.BytesIO()
+    torch.jit.save(traced, buf, _extra_files={"mobile_nn.json": json.dumps(md, indent=1)})
+    path = Path(path)
+    atomic_write_bytes(path, buf.getvalue())
+    return [path]
+
+
+def _onnx_symbolics():
+    """Symbolic functions the legacy (TorchScript-based) ONNX exporter lacks or gets
+    wrong for float64: ``mT`` (transpose of the last two axes) and the angle wrap
+    ``atan2(sin a, cos a)``, exported as ``a - 2 pi round(a / 2 pi)`` (the same value up to
+    rounding; onnxruntime has no float64 Atan)."""
+    from torch.onnx import symbolic_helper as sh
+    from torch.onnx import symbolic_opset9 as op9
+
+    def mT(g, self):
+        r = sh._get_tensor_rank(self)
+        if r is None:
+            raise RuntimeError("ONNX export: mT of a tensor of unknown rank")
+        perm = list(range(r))
+        perm[-1], perm[-2] = perm[-2], perm[-1]
+        return g.op("Transpose", self, perm_i=perm)
+
+    def atan2(g, y, x):
+        yn, xn = y.node(), x.node()
+        if (yn.kind() == "onnx::Sin" and xn.kind() == "onnx::Cos"
+                and next(yn.inputs()).unique() == next(xn.inputs()).unique()):
+            a = next(yn.inputs())
+            st = sh._try_get_scalar_type(a)
+            tdt = torch.float32 if st is not None and st.dtype() == torch.float32 else torch.float64
+            two_pi = g.op("Constant", value_t=torch.tensor(2.0 * math.pi, dtype=tdt))
+            return g.op("Sub", a, g.op("Mul", g.op("Round", g.op("Div", a, two_pi)), two_pi))
+        return op9.atan2(g, y, x)
+
+    return {"aten::mT": mT, "aten::atan2": atan2}
+
+
+def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = None,
+                predictor: bool = True, opset: int = 17) -> list[Path]:
+    """Two ONNX files (opset 17): ``path`` holds the fused controller (inputs pose, q_ref1,
+    q_ref2, u_prev; output u), ``<stem>.predictor.onnx`` beside it the predictor step
+    (inputs u, q_in, hco, h; outputs q_next, hco_next, h_next), if the run has one and
+    ``predictor`` is true. The batch axis is dynamic; export metadata is in each model's
+    ``metadata_props["mobile_nn"]`` (JSON)."""
+    try:
+        import onnx
+    except ImportError:
+        raise ImportError("ONNX export needs the onnx package: pip install 'mobile-nn[onnx]'") from None
+    graph = _export_copy(policy, dtype, predictor)
+    ctrl, pred = _examples(graph, 2)
+    path = Path(path)
+    md = export_metadata(policy, graph, "onnx")
+    jobs = [(path, graph, ctrl, list(INPUT_NAMES), ["u"])]
+    if pred is not None:
+        ppath = path.with_name(path.stem + ".predictor.onnx")
+        md["predictor_file"] = ppath.name
+
+        class _Step(nn.Module):
+            def __init__(self, g):
+                super().__init__()
+                self.g = g
+
+            def forward(self, u, q_in, hco, h):
+                return self.g.predict(u, q_in, hco, h)
+
+        jobs.append((ppath, _Step(graph).eval(), pred, list(PREDICTOR_INPUT_NAMES), list(PREDICTOR_OUTPUT_NAMES)))
+    blobs = []
+    symbolics = _onnx_symbolics()
+    for name, fn in symbolics.items():
+        torch.onnx.register_custom_op_symbolic(name, fn, opset)
+    try:
+        for out, module, args, in_names, out_names in jobs:
+            buf = io.BytesIO()
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                torch.onnx.export(module, args, buf, dynamo=False, opset_version=opset, input_names=in_names,
+                                  output_names=out_names, dynamic_axes={n: {0: "batch"} for n in in_names + out_names})
+            model = onnx.load_from_string(buf.getvalue())
+            model.producer_name = "mobile-nn"
+            entry = model.metadata_props.add()
+            entry.key, entry.value = "mobile_nn", json.dumps(md)
+            onnx.checker.check_model(model)
+            blobs.append((out, model.SerializeToString()))
+    finally:
+        for name in symbolics:
+            torch.onnx.unregister_custom_op_symbolic(name, opset)
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        ort = None
+    if ort is not None:  # check the files run and agree with PyTorch before writing them
+        sessions = {m: ort.InferenceSession(b, providers=["CPUExecutionProvider"])
+                    for m, (_, b) in zip(("forward", "predict"), blobs)}
+
+        def run(method, args):
+            s = sessions[method]
+            names = INPUT_NAMES if method == "forward" else PREDICTOR_INPUT_NAMES
+            res = s.run(None, {n: a.numpy() for n, a in zip(names, args)})
+            return res[0] if method == "forward" else res
+
+        _check_graph(run, graph, "ONNX")
+    for out, blob in blobs:
+        atomic_write_bytes(out, blob)
+    return [out for out, _ in blobs]
+
+
+def export(policy: Policy, path: str | Path, fmt: str = "torchscript", dtype: str | None = None,
+           predictor: bool = True) -> list[Path]:
+    """Export in ``fmt`` (one of :data:`EXPORT_FORMATS`); returns the files written."""
+    if fmt not in EXPORT_FORMATS:
+        raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    dtypes = {"float64": torch.float64, "float32": torch.float32, None: None}
+    if dtype not in dtypes:
+        raise ValueError(f"dtype must be float64 or float32, got {dtype!r}")
+    fn = export_torchscript if fmt == "torchscript" else export_onnx
+    return fn(policy, path, dtype=dtypes[dtype], predictor=predictor)

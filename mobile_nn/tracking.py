@@ -1,0 +1,128 @@
+"""One small interface for every tracking controller (neural or classical).
+
+A :class:`TrackingController` is reset at the start of a run and then asked, once per
+sample, for the wheel speeds given the pose it measures; it may learn from what it
+observes afterwards (online adaptation). Evaluation, comparison and the Gymnasium
+environment only ever talk to this interface.
+"""
+from __future__ import annotations
+
+import abc
+import time
+
+import torch
+
+from .trajectories import Reference
+
+__all__ = ["TrackingController", "NeuralTracker"]
+
+
+class TrackingController(abc.ABC):
+    """Base class of every controller that drives the robot along a reference.
+
+    Poses are (..., 3) tensors (a batch of robots is a leading shape) and the returned
+    wheel speeds (..., 2) are what the controller commands, in m/s.
+    """
+
+    name: str = "controller"
+    #: seconds spent inside :meth:`act` (and :meth:`observe`) since the last reset
+    compute_time_s: float = 0.0
+    #: solver failures since the last reset (for optimisation-based controllers)
+    failures: int = 0
+
+    def reset(self, q0: torch.Tensor, ref: Reference) -> None:
+        """Start a new run from pose ``q0`` along ``ref``."""
+        self.compute_time_s = 0.0
+        self.failures = 0
+
+    @abc.abstractmethod
+    def act(self, k: int, q: torch.Tensor, ref: Reference) -> torch.Tensor:
+        """Wheel speeds (..., 2) for sample k given the measured pose ``q`` (..., 3)."""
+
+    def observe(self, k: int, q: torch.Tensor, u: torch.Tensor, q_next: torch.Tensor,
+                ref: Reference) -> None:
+        """Called after the plant moved: measured pose before/after and the command.
+        Learning controllers adapt here; the default does nothing."""
+
+    def timed_act(self, k, q, ref):
+        t = time.perf_counter()
+        u = self.act(k, q, ref)
+        self.compute_time_s += time.perf_counter() - t
+        return u
+
+
+class NeuralTracker(TrackingController):
+    """The MLP controller of the paper behind the common interface.
+
+    Args:
+        controller: a trained :class:`~mobile_nn.models.base.Controller`.
+        predictor: the frozen predictor (needed only when adapting online).
+        adapt: keep training the controller online through the frozen predictor while
+            it drives (one gradient step per sample, the paper's online rule).
+        adapt_lr: learning rate of that online rule.
+        adapt_optimizer: ``sgd`` (the paper) or ``adam``.
+        adapt_error: ``measured``: the error the robot actually made, q_r(k+1) minus the
+            measured q(k+1), sent back through the predictor's Jacobian d q_m / d u (the
+            predictor supplies only the sensitivity, so errors it does not model, such as a
+            model mismatch or a disturbance, are still corrected); ``model``: eq. 32 as in
+            training, q_r(k+1) - q_m(k+1), which a frozen nominal model cannot see past.
+    """
+
+    def __init__(self, controller, predictor=None, adapt: bool = False, adapt_lr: float = 0.01,
+                 adapt_optimizer: str = "sgd", frame: str = "exact", name: str | None = None,
+                 adapt_error: str = "measured"):
+        if adapt_error not in ("measured", "model"):
+            raise ValueError(f"controller.adapt_error must be 'measured' or 'model', got {adapt_error!r}")
+        self.adapt_error = adapt_error
+        if adapt and predictor is None:
+            raise ValueError("controller.adapt=true needs the predictor")
+        self.controller, self.predictor, self.adapt = controller, predictor, bool(adapt)
+        self.adapt_lr, self.adapt_optimizer, self.frame = float(adapt_lr), adapt_optimizer, frame
+        self.name = name or ("neural_adaptive" if adapt else "neural")
+        self._initial = {k: v.clone() for k, v in controller.state_dict().items()}
+        if predictor is not None:
+            for p in predictor.parameters():
+                p.requires_grad_(False)
+
+    def reset(self, q0, ref):
+        super().reset(q0, ref)
+        # every run starts from the trained weights, whatever an earlier run adapted
+        self.controller.load_state_dict(self._initial)
+        self.u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
+        self.state = None if self.predictor is None else self.predictor.initial_state(q0.shape[:-1])
+        if self.adapt:
+            params = list(self.controller.parameters())
+            self.opt = (torch.optim.Adam(params, lr=self.adapt_lr) if self.adapt_optimizer == "adam"
+                        else torch.optim.SGD(params, lr=self.adapt_lr))
+
+    def act(self, k, q, ref):
+        qe = ref.q_ext
+        with torch.no_grad():
+            u = self.controller(self.controller.features(q, qe[k + 1], qe[k + 2], self.u_prev))
+        self._z = (q, self.u_prev)
+        self.u_prev = u
+        return u
+
+    def observe(self, k, q, u, q_next, ref):
+        if not self.adapt:
+            return
+        t = time.perf_counter()
+        from .control import model_loss
+
+        qe = ref.q_ext
+        q_k, u_prev = self._z
+        u_g = self.controller(self.controller.features(q_k, qe[k + 1], qe[k + 2], u_prev))
+        q_m, state = self.predictor.step(u_g, q_k, self.state)
+        self.state = tuple(s.detach() for s in state)
+        if self.adapt_error == "model":
+            loss = model_loss(qe[k + 1], q_m, self.frame).sum()
+        else:
+            # surrogate whose gradient in u is -J^T e with e the measured world-frame error
+            e = qe[k + 1] - q_next
+            e = torch.cat((e[..., :2], torch.atan2(torch.sin(e[..., 2:]), torch.cos(e[..., 2:]))), -1)
+            loss = -(e.detach() * q_m).sum()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if all(torch.isfinite(p.grad).all() for p in self.controller.parameters() if p.grad is not None):
+            self.opt.step()
+        self.compute_time_s += time.perf_counter() - t
