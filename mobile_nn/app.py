@@ -129,12 +129,22 @@ def _cleanup_empty_run(out_dir: Path) -> None:
 
 def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False) -> float:
     """Run ``fn``; turn known errors into one line on stderr and a non-zero exit (or, in a
-    multirun job, an infinite objective so the sweep goes on)."""
+    multirun job, an infinite objective so the sweep goes on).
+
+    In a multirun job every failure, expected or not, is recorded in
+    ``out_dir/metrics.json`` (``status`` config_error | diverged | error, ``error``,
+    ``objective: Infinity``) and the job dir is kept, so the sweep summary lists it."""
+    from .sweep import file_stamp, record_failure
+
     full = os.environ.get("HYDRA_FULL_ERROR") == "1"
+    before = file_stamp(Path(out_dir) / "metrics.json") if multirun else None
     try:
         return fn()
     except ConfigError as e:
-        _cleanup_empty_run(out_dir)
+        if multirun:
+            record_failure(out_dir, "config_error", str(e), since=before)
+        else:
+            _cleanup_empty_run(out_dir)
         if full:
             raise
         print(f"error: {e}", file=sys.stderr)
@@ -142,12 +152,25 @@ def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False
             return math.inf
         sys.exit(2)
     except (CheckpointError, Diverged) as e:
+        if multirun:
+            record_failure(out_dir, "diverged" if isinstance(e, Diverged) else "error", str(e), since=before)
         if full:
             raise
         print(f"error: {e}", file=sys.stderr)
         if multirun:
             return math.inf
         sys.exit(3)
+    except Exception as e:  # unexpected: a single run shows the traceback; a sweep job is recorded
+        if not multirun:
+            raise
+        import traceback
+
+        tb = traceback.format_exc()
+        record_failure(out_dir, "error", f"{type(e).__name__}: {e}", since=before, traceback=tb)
+        if full:
+            raise
+        print(tb, end="", file=sys.stderr)
+        return math.inf
 
 
 def train_main(cfg: DictConfig, out_dir: str | Path) -> float:
@@ -160,8 +183,9 @@ def train_main(cfg: DictConfig, out_dir: str | Path) -> float:
     atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
     plain = OmegaConf.to_container(cfg, resolve=True)
     metrics = run_training(parts, plain, out)
-    obj = metrics.get(cfg.get("objective", "tracking.mse"), math.inf)
-    return float(obj) if metrics.get("status") == "ok" else math.inf
+    from .sweep import objective_value
+
+    return objective_value(metrics, cfg.get("objective", "tracking.mse"))
 
 
 def _instantiate(cfg: DictConfig, key: str):

@@ -24,10 +24,11 @@ from .robot import Unicycle, body_to_wheels, robot_frame_error
 from .tracking import TrackingController
 from .trajectories import Reference
 
-__all__ = ["Kanayama", "NMPC", "KANAYAMA_TARGETS", "NMPC_SOLVERS"]
+__all__ = ["Kanayama", "NMPC", "KANAYAMA_TARGETS", "NMPC_SOLVERS", "NMPC_HESSIANS"]
 
 KANAYAMA_TARGETS = ("current", "next")
 NMPC_SOLVERS = ("sqp_qrqp", "sqp_qpoases", "sqp_osqp", "ipopt")
+NMPC_HESSIANS = ("exact", "gauss-newton")
 
 
 def _finite(name: str, value: Any, *, minimum: float | None = None, strict: bool = False,
@@ -146,10 +147,13 @@ class NMPC(TrackingController):
         L, Ts: nominal model (must match the reference's Ts).
         v_max: wheel-speed bound (m/s), ``None`` = unbounded.
         w_pos, w_theta, w_terminal, w_u, w_du: cost weights (>= 0).
-        solver: ``sqp_qrqp`` (default: CasADi ``sqpmethod``, exact Hessian made positive
-            definite by eigenvalue clipping, CasADi's active-set ``qrqp`` for the QPs),
-            ``sqp_qpoases``, ``sqp_osqp`` (the same SQP with another QP solver) or
-            ``ipopt`` (interior point). The docs give the measurements behind the default.
+        solver: ``sqp_qrqp`` (default: CasADi ``sqpmethod`` with CasADi's dense
+            active-set ``qrqp`` for the QPs), ``sqp_qpoases``, ``sqp_osqp`` (the same SQP
+            with another QP solver) or ``ipopt`` (interior point). The docs give the
+            measurements behind the default.
+        hessian: SQP only: ``exact`` (default; negative eigenvalues reflected) or
+            ``gauss-newton`` (2 J_r^T J_r of the residuals; converges slowly when the
+            residuals stay large, e.g. under a tight v_max).
         max_iter: iteration cap of the solver (SQP iterations or IPOPT iterations).
         tol: IPOPT tolerance (ignored by the SQP solvers, which use their own).
     """
@@ -159,8 +163,8 @@ class NMPC(TrackingController):
     def __init__(self, horizon: int = 8, L: float = 0.306, Ts: float = 0.1,
                  v_max: float | None = None, w_pos: float = 1.0, w_theta: float = 1.0,
                  w_terminal: float = 1.0, w_u: float = 1e-3, w_du: float = 1e-3,
-                 solver: str = "sqp_qrqp", max_iter: int = 100, tol: float = 1e-8,
-                 name: str | None = None):
+                 solver: str = "sqp_qrqp", hessian: str = "exact", max_iter: int = 100,
+                 tol: float = 1e-8, name: str | None = None):
         p = "controller.tracker."
         if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1:
             raise ConfigError(f"{p}horizon must be an integer >= 1, got {horizon!r}")
@@ -175,7 +179,9 @@ class NMPC(TrackingController):
         self.w = {k: _finite(p + k, v, minimum=0.0) for k, v in
                   dict(w_pos=w_pos, w_theta=w_theta, w_terminal=w_terminal, w_u=w_u,
                        w_du=w_du).items()}
-        self.solver_name, self.max_iter = solver, int(max_iter)
+        if hessian not in NMPC_HESSIANS:
+            raise ConfigError(f"{p}hessian must be one of {NMPC_HESSIANS}, got {hessian!r}")
+        self.solver_name, self.hessian, self.max_iter = solver, hessian, int(max_iter)
         self.tol = _finite(p + "tol", tol, minimum=0.0, strict=True)
         if name is not None:
             self.name = name
@@ -195,7 +201,8 @@ class NMPC(TrackingController):
         q_ref = ca.SX.sym("q_ref", 3, H)      # q_r(k+1 .. k+H)
         u_ff = ca.SX.sym("u_ff", 2, H)        # feedforward u(k .. k+H-1)
         u_last = ca.SX.sym("u_last", 2)       # command applied at k-1
-        q, u_prev, J = q0, u_last, 0
+        # the cost is a sum of squares, J = |r|^2, of these weighted residuals
+        res, q, u_prev = [], q0, u_last
         for j in range(H):
             u = U[:, j]
             v, om = (u[0] + u[1]) / 2, (u[0] - u[1]) / L
@@ -203,11 +210,14 @@ class NMPC(TrackingController):
             d = q_ref[:, j] - q
             dth = ca.atan2(ca.sin(d[2]), ca.cos(d[2]))
             scale = w["w_terminal"] if j == H - 1 else 1.0
-            J += scale * (w["w_pos"] * (d[0] ** 2 + d[1] ** 2) + w["w_theta"] * dth ** 2)
-            J += w["w_u"] * ca.sumsqr(u - u_ff[:, j]) + w["w_du"] * ca.sumsqr(u - u_prev)
+            res += [math.sqrt(scale * w["w_pos"]) * d[:2], math.sqrt(scale * w["w_theta"]) * dth,
+                    math.sqrt(w["w_u"]) * (u - u_ff[:, j]), math.sqrt(w["w_du"]) * (u - u_prev)]
             u_prev = u
+        r = ca.vertcat(*res)
+        x = ca.vec(U)
+        J = ca.sumsqr(r)
         P = ca.vertcat(q0, ca.vec(q_ref), ca.vec(u_ff), u_last)
-        nlp = {"x": ca.vec(U), "p": P, "f": J}
+        nlp = {"x": x, "p": P, "f": J}
         if self.solver_name == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes",
                     "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol,
@@ -222,8 +232,20 @@ class NMPC(TrackingController):
             qp_opts["error_on_fail"] = False
             opts = {"qpsol": qp, "qpsol_options": qp_opts, "print_header": False,
                     "print_iteration": False, "print_status": False, "print_time": False,
-                    "max_iter": self.max_iter, "convexify_strategy": "eigen-clip",
-                    "error_on_fail": False}
+                    "max_iter": self.max_iter, "error_on_fail": False}
+            # The QP needs a positive definite Hessian: the exact one (nonconvex cost) has
+            # its negative eigenvalues reflected; a longer backtracking line search (20
+            # instead of 3 trials) keeps the full SQP step from running off when few
+            # bounds are active. Both settings were needed for a near-zero failure rate.
+            opts["convexify_strategy"] = "eigen-reflect"
+            opts["max_iter_ls"] = 20
+            if self.hessian == "gauss-newton":
+                # 2 Jr^T Jr: positive semi-definite by construction
+                lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 0)
+                Jr = ca.jacobian(r, x)
+                opts["hess_lag"] = ca.Function(
+                    "nlp_hess_l", [x, P, lam_f, lam_g], [lam_f * 2 * ca.mtimes(Jr.T, Jr)],
+                    ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
             self._solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
         bound = math.inf if self.v_max is None else self.v_max
         self._lbx = np.full(2 * H, -bound)
@@ -317,41 +339,54 @@ def _main(argv=None) -> None:  # pragma: no cover - a report script
     import argparse
 
     ap = argparse.ArgumentParser(description="Classical baselines on the paper's lemniscate "
-                                             "from the paper's start pose.")
+                                             "from the paper's start pose (one line per run).")
     ap.add_argument("--steps", type=int, default=100, help="samples (100 = one period)")
     ap.add_argument("--horizons", type=int, nargs="+", default=[8])
     ap.add_argument("--solvers", nargs="+", default=["sqp_qrqp"], choices=NMPC_SOLVERS)
+    ap.add_argument("--hessians", nargs="+", default=["exact"], choices=NMPC_HESSIANS,
+                    help="SQP Hessians to run (ignored by ipopt)")
     ap.add_argument("--v-max", type=float, nargs="*", default=[2.0, 0.8],
                     help="wheel-speed bounds (m/s) to run both controllers at, besides unbounded")
-    ap.add_argument("--repeats", type=int, default=1,
-                    help="NMPC runs per setting; solve-time statistics pool all of them")
+    ap.add_argument("--offsets", type=int, default=0,
+                    help="also start from this many random offsets of q(0) (std 0.2 m, 0.2 m, "
+                         "0.6 rad, seed 0); MSEs are then means over all starts and solve "
+                         "statistics pool all solves")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     plant, ref, q0 = _lemniscate_setup(args.steps)
+    g = np.random.default_rng(0)
+    starts = [q0] + [q0 + torch.as_tensor(g.normal(0.0, 1.0, 3) * [0.2, 0.2, 0.6])
+                     for _ in range(args.offsets)]
 
-    def report(label, make, repeats=1):
-        walls, cpus = [], []
-        for _ in range(repeats):
+    def report(label, make):
+        walls, cpus, mses, peak, fails, step = [], [], [], 0.0, 0, []
+        for s0 in starts:
             tr = make()
-            ep, m = _run(tr, plant, ref, q0)
+            ep, m = _run(tr, plant, ref, s0)
+            mses.append(m["mse"])
+            peak = max(peak, float(np.abs(ep.u).max()))
+            fails += int(tr.failures)
+            step.append(ep.compute_time_s / len(ep.u))
             walls += getattr(tr, "solve_times", [])
             cpus += getattr(tr, "solve_cpu_times", [])
-        line = (f"{label:<32} mse={m['mse']:.4e} pos_rmse={m['position_rmse']:.4e} "
-                f"max|u|={float(np.abs(ep.u).max()):.3f} step_ms={1e3 * ep.compute_time_s / len(ep.u):.3f}")
+        line = (f"{label:<40} mse={np.mean(mses):.4e} max|u|={peak:.3f} "
+                f"act_ms={1e3 * np.mean(step):.3f}")
         if walls:
             w, c = np.asarray(walls) * 1e3, np.asarray(cpus) * 1e3
-            line += (f" solve_ms(wall) median={np.median(w):.3f} p95={np.percentile(w, 95):.3f}"
-                     f" max={w.max():.2f} | (cpu) median={np.median(c):.3f}"
-                     f" p95={np.percentile(c, 95):.3f} failures={tr.failures}")
+            line += (f" solve_ms wall median={np.median(w):.3f} p95={np.percentile(w, 95):.3f}"
+                     f" max={w.max():.2f} | cpu median={np.median(c):.3f}"
+                     f" p95={np.percentile(c, 95):.3f} failures={fails}/{len(w)}")
         print(line, flush=True)
 
     report("feedforward only", lambda: Kanayama(K_x=0.0, K_theta=0.0))
     for vm in [None, *args.v_max]:
         report(f"kanayama v_max={vm}", lambda: Kanayama(v_max=vm))
         for s in args.solvers:
-            for h in args.horizons:
-                report(f"nmpc {s} H={h} v_max={vm}",
-                       lambda: NMPC(horizon=h, v_max=vm, solver=s), args.repeats)
+            for hs in (["exact"] if s == "ipopt" else args.hessians):
+                for h in args.horizons:
+                    tag = s if s == "ipopt" else f"{s}/{hs}"
+                    report(f"nmpc {tag} H={h} v_max={vm}",
+                           lambda: NMPC(horizon=h, v_max=vm, solver=s, hessian=hs))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -109,14 +109,20 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
 
         # ---------------------------------------------------------------- controller
         traj = parts.trajectory
-        n_steps = int(round(float(ccfg.get("train_periods", 1)) * traj.period / robot.Ts))
-        ref = traj.reference(n_steps, robot.Ts, dtype=dtype)
-        q0 = torch.tensor(traj.start_pose(), dtype=dtype)
         controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
-        q0_train = _start_poses(q0, int(ccfg.get("train_robots", 1)), ccfg.get("start_noise", [0, 0, 0]), g_ctrl)
+        if hasattr(traj, "batch"):
+            # a random draw of references, one per training robot; evaluate on member 0
+            ref_train, q0_train, ref = traj.batch(robot.Ts, run_seed=int(cfg["seed"]), dtype=dtype)
+            q0 = q0_train[0]
+        else:
+            n_steps = int(round(float(ccfg.get("train_periods", 1)) * traj.period / robot.Ts))
+            ref = ref_train = traj.reference(n_steps, robot.Ts, dtype=dtype)
+            q0 = torch.tensor(traj.start_pose(), dtype=dtype)
+            q0_train = _start_poses(q0, int(ccfg.get("train_robots", 1)), ccfg.get("start_noise", [0, 0, 0]),
+                                    g_ctrl)
         before = {k: v.clone() for k, v in predictor.state_dict().items()}
         t = time.perf_counter()
-        ctrl = train_controller(controller, predictor, robot, ref, q0_train, stage_config(ccfg),
+        ctrl = train_controller(controller, predictor, robot, ref_train, q0_train, stage_config(ccfg),
                                 frame=ccfg.get("frame", "exact"), jacobian=ccfg.get("jacobian", "predictor"),
                                 log=logger.scalar, progress=progress)
         timing["controller"] = time.perf_counter() - t

@@ -1,0 +1,30 @@
+"""Gymnasium environments (optional extra: ``pip install 'mobile-nn[gym]'``).
+
+Importing this package registers ``mobile_nn/UnicycleTracking-v0``::
+
+    import gymnasium
+    import mobile_nn.envs  # noqa: F401  (registers the id)
+
+    env = gymnasium.make("mobile_nn/UnicycleTracking-v0", trajectory="lemniscate",
+                         scenario={"noise_std": [0.05, 0.05, 0.1]})
+
+``gymnasium.make_vec("mobile_nn/UnicycleTracking-v0", num_envs=N)`` builds the batched
+:class:`UnicycleTrackingVecEnv` (torch-batched robots, one process).
+"""
+try:
+    import gymnasium  # noqa: F401
+except ImportError:  # pragma: no cover - depends on the installed extras
+    raise ImportError("mobile_nn.envs needs gymnasium: pip install 'mobile-nn[gym]'") from None
+
+from gymnasium.envs.registration import register, registry
+
+from .tracking import OBSERVATION, SCENARIO_KEYS, UnicycleTrackingEnv, UnicycleTrackingVecEnv, parse_scenario
+
+__all__ = ["ENV_ID", "UnicycleTrackingEnv", "UnicycleTrackingVecEnv", "OBSERVATION", "SCENARIO_KEYS",
+           "parse_scenario"]
+
+ENV_ID = "mobile_nn/UnicycleTracking-v0"
+
+if ENV_ID not in registry:
+    register(id=ENV_ID, entry_point="mobile_nn.envs.tracking:UnicycleTrackingEnv",
+             vector_entry_point="mobile_nn.envs.tracking:UnicycleTrackingVecEnv")

@@ -1,0 +1,247 @@
+"""Sweeps (``python scripts/train.py -m ...``): a run's objective, the record of a failed
+job, and the end-of-sweep summary.
+
+* :func:`objective_value` is what a job returns to the sweeper: the ``objective`` metric of
+  a run whose status is ``ok``, else ``inf`` (so a failed job ranks last, never first).
+* :func:`record_failure` writes ``<job dir>/metrics.json`` for a job that raised, so every
+  job of a sweep leaves a record (``status``, ``error``, ``objective: Infinity``).
+* :class:`SweepSummary` is a Hydra callback: at the end of a multirun it lists every job of
+  the sweep, best first, in ``<sweep dir>/summary.json`` and ``summary.md``. Enable it with
+  ``hydra/callbacks=summary`` (conf/hydra/callbacks/summary.yaml); ``hparams_search=optuna``
+  enables it by itself.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
+
+from .checkpoint import atomic_write_bytes, write_json
+
+__all__ = ["objective_value", "file_stamp", "record_failure", "collect_rows", "write_summary",
+           "SweepSummary"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_OBJECTIVE = "tracking.mse"
+SUMMARY_METRICS = ("tracking.mse", "tracking.position_rmse")
+
+
+def _number(v: Any) -> float | None:
+    """A finite float, or None (missing, non-numeric, NaN or infinite)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def objective_value(metrics: dict, key: str = DEFAULT_OBJECTIVE) -> float:
+    """The objective a job returns: ``metrics[key]`` if the run's status is ``ok`` and the
+    value is a finite number, otherwise ``inf``."""
+    if metrics.get("status") != "ok":
+        return math.inf
+    v = _number(metrics.get(key))
+    return math.inf if v is None else v
+
+
+def file_stamp(path: str | Path) -> tuple | None:
+    """Identity of a file's current version (None if absent): compare two stamps to tell
+    whether it was (re)written in between."""
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return None
+    return (st.st_ino, st.st_mtime_ns, st.st_size)
+
+
+def record_failure(out_dir: str | Path, status: str, message: str, since: tuple | None = None,
+                   traceback: str | None = None) -> Path:
+    """Write ``out_dir/metrics.json`` for a job that failed with ``status``
+    (``config_error``, ``diverged`` or ``error``).
+
+    If the pipeline already wrote metrics.json during this job (its stamp differs from
+    ``since``), its metrics are kept and the failure is added to them; a stale file from an
+    earlier run in the same directory is replaced.
+    """
+    path = Path(out_dir) / "metrics.json"
+    rec: dict = {}
+    if path.is_file() and file_stamp(path) != since:
+        try:
+            loaded = json.loads(path.read_text())
+            rec = loaded if isinstance(loaded, dict) else {}
+        except (OSError, ValueError):
+            rec = {}
+    if rec.get("status", "ok") == "ok":
+        rec["status"] = status
+    rec["error"] = message
+    rec["objective"] = math.inf
+    if traceback:
+        rec["traceback"] = traceback
+    write_json(path, rec)
+    return path
+
+
+# ---------------------------------------------------------------- summary
+def _job_dirs(sweep_dir: Path) -> list[Path]:
+    """Directories under the sweep dir that hold a job: a ``.hydra/`` or a ``metrics.json``
+    (any depth, so a ``hydra.sweep.subdir`` with '/' works; submitit's folder is skipped)."""
+    found = set()
+    for marker in ("metrics.json", ".hydra"):
+        for p in sweep_dir.rglob(marker):
+            job = p.parent
+            rel = job.relative_to(sweep_dir)
+            if job == sweep_dir or any(part.startswith(".") for part in rel.parts):
+                continue
+            if marker == ".hydra" and not p.is_dir():
+                continue
+            found.add(job)
+    # drop a directory nested inside another job's directory (e.g. something under tb/)
+    jobs = [j for j in found if not any(o != j and o in j.parents for o in found)]
+    return sorted(jobs, key=lambda j: _natural_key(j.relative_to(sweep_dir).as_posix()))
+
+
+def _natural_key(name: str) -> list:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+
+def _load_yaml(path: Path) -> Any:
+    try:
+        return OmegaConf.to_container(OmegaConf.load(path), resolve=False)
+    except Exception:  # missing, unreadable or not YAML: the row says what it can
+        return None
+
+
+def _job_row(sweep_dir: Path, job: Path, objective: str, metric_keys: Sequence[str]) -> dict:
+    overrides = _load_yaml(job / ".hydra" / "overrides.yaml")
+    overrides = [str(o) for o in overrides] if isinstance(overrides, list) else []
+    job_cfg = _load_yaml(job / ".hydra" / "config.yaml")
+    key = objective
+    if isinstance(job_cfg, dict) and isinstance(job_cfg.get("objective"), str):
+        key = job_cfg["objective"]  # the objective the job itself used
+    error = None
+    metrics: dict = {}
+    path = job / "metrics.json"
+    if not path.is_file():
+        status, error = "missing", "no metrics.json (the job did not finish, or was not run)"
+    else:
+        try:
+            loaded = json.loads(path.read_text())
+            if not isinstance(loaded, dict):
+                raise ValueError("not a JSON object")
+            metrics = loaded
+            status = str(metrics.get("status", "unknown"))
+            error = metrics.get("error")
+        except (OSError, ValueError) as e:
+            status, error = "unreadable", f"metrics.json: {e}"
+    row = {
+        "job": job.relative_to(sweep_dir).as_posix(),
+        "overrides": overrides,
+        "objective": _number(objective_value(metrics, key)) if metrics else None,
+        "status": status,
+    }
+    for k in metric_keys:
+        row[k] = _number(metrics.get(k))
+    if error is not None:
+        row["error"] = str(error)
+    return row
+
+
+def _maximize(direction: Any) -> bool:
+    if isinstance(direction, (list, tuple)) or OmegaConf.is_list(direction):
+        direction = direction[0] if len(direction) else "minimize"
+    return str(direction).lower().rsplit(".", 1)[-1] == "maximize"
+
+
+def collect_rows(sweep_dir: str | Path, objective: str = DEFAULT_OBJECTIVE,
+                 metric_keys: Sequence[str] = SUMMARY_METRICS, maximize: bool = False) -> list[dict]:
+    """One row per job under ``sweep_dir``, best objective first; jobs without a finite
+    objective (failed, missing) follow in job order."""
+    sweep_dir = Path(sweep_dir)
+    rows = [_job_row(sweep_dir, j, objective, metric_keys) for j in _job_dirs(sweep_dir)]
+    scored = [r for r in rows if r["objective"] is not None]
+    rest = [r for r in rows if r["objective"] is None]
+    scored.sort(key=lambda r: -r["objective"] if maximize else r["objective"])  # stable: ties keep job order
+    return scored + rest
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _md_cell(s: str) -> str:
+    return s.replace("|", "\\|").replace("\n", " ")
+
+
+def write_summary(sweep_dir: str | Path, rows: list[dict], objective: str = DEFAULT_OBJECTIVE,
+                  metric_keys: Sequence[str] = SUMMARY_METRICS, maximize: bool = False) -> tuple[Path, Path]:
+    """Write ``summary.json`` (the rows; non-finite numbers are ``null``, the row's
+    ``status`` says why) and ``summary.md`` (a table) into ``sweep_dir``."""
+    sweep_dir = Path(sweep_dir)
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    json_path, md_path = sweep_dir / "summary.json", sweep_dir / "summary.md"
+    write_json(json_path, rows)
+
+    counts: dict[str, int] = {}
+    for r in rows:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    lines = [f"# Sweep summary: {sweep_dir}", "",
+             f"- objective: `{objective}` ({'maximised' if maximize else 'minimised'}); "
+             f"failed or missing jobs have no objective and are listed last",
+             f"- jobs: {len(rows)} ({', '.join(f'{v} {k}' for k, v in sorted(counts.items())) or 'none'})"]
+    if rows and rows[0]["objective"] is not None:
+        lines.append(f"- best: `{rows[0]['job']}` with {objective} = {_fmt(rows[0]['objective'])}")
+    lines += ["", "| rank | job | objective | status | " + " | ".join(metric_keys) + " | overrides |",
+              "|---:|---|---:|---|" + "---:|" * len(metric_keys) + "---|"]
+    for i, r in enumerate(rows, 1):
+        status = r["status"] + (f": {r['error']}" if r.get("error") else "")
+        cells = [str(i), f"`{r['job']}`", _fmt(r["objective"]), status,
+                 *(_fmt(r.get(k)) for k in metric_keys), " ".join(r["overrides"])]
+        lines.append("| " + " | ".join(_md_cell(c) for c in cells) + " |")
+    atomic_write_bytes(md_path, ("\n".join(lines) + "\n").encode())
+    return json_path, md_path
+
+
+class SweepSummary(Callback):
+    """Hydra callback: at the end of a multirun, write ``summary.json`` and ``summary.md``
+    into the sweep directory, listing every job with its objective, best first.
+
+    ``metrics``: the metrics.json keys to show per job (besides the objective).
+    """
+
+    def __init__(self, metrics: Iterable[str] = SUMMARY_METRICS) -> None:
+        self.metrics = tuple(metrics)
+        self.sweep_dir: str | None = None
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        self.sweep_dir = self._sweep_dir(config)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep_dir = self._sweep_dir(config)
+        # ${now:...} in hydra.sweep.dir is cached per config, so this is normally the dir
+        # the launcher used; fall back to the one seen at the start if it is not there
+        if self.sweep_dir and not Path(sweep_dir).is_dir() and Path(self.sweep_dir).is_dir():
+            sweep_dir = self.sweep_dir
+        objective = OmegaConf.select(config, "objective", default=DEFAULT_OBJECTIVE) or DEFAULT_OBJECTIVE
+        maximize = _maximize(OmegaConf.select(config, "hydra.sweeper.direction", default="minimize"))
+        rows = collect_rows(sweep_dir, objective, self.metrics, maximize=maximize)
+        json_path, md_path = write_summary(sweep_dir, rows, objective, self.metrics, maximize=maximize)
+        n_ok = sum(r["objective"] is not None for r in rows)
+        if rows and rows[0]["objective"] is not None:
+            log.info(f"Sweep summary: {n_ok}/{len(rows)} jobs with an objective; best {rows[0]['job']} "
+                     f"({objective} = {rows[0]['objective']:.6g}); see {md_path}")
+        else:
+            log.warning(f"Sweep summary: none of the {len(rows)} jobs produced an objective; see {md_path}")
+
+    @staticmethod
+    def _sweep_dir(config: DictConfig) -> str:
+        return str(OmegaConf.select(config, "hydra.sweep.dir"))
