@@ -51,6 +51,31 @@ def check_group_overrides(argv: list[str], conf_dir: Path = CONF_DIR) -> None:
                                       f"choose one of: {', '.join(groups[key])}")
 
 
+def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> None:
+    """Compose the config the way Hydra will and turn any override error into one
+    ConfigError line (Hydra's own report spans several lines). Sweeps are left to Hydra."""
+    check_group_overrides(argv, conf_dir)
+    if any(a in ("-m", "--multirun") or a.startswith("--") for a in argv):
+        return
+    overrides = [a for a in argv if not a.startswith(("hydra.", "hydra/", "+hydra", "-"))]
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
+            compose(config_name, overrides=overrides)
+    except Exception as e:  # ConfigCompositionException, OverrideParseException, ...
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        cause = e.__cause__
+        detail = [ln.strip() for ln in str(cause).splitlines() if ln.strip()] if cause else []
+        msg = lines[0] if lines else type(e).__name__
+        extra = next((ln for ln in detail + lines[1:] if not ln.startswith(("full_key", "object_type",
+                                                                              "reference_type", "To append"))), "")
+        raise ConfigError(f"{msg} {extra}".strip()) from None
+    finally:
+        GlobalHydra.instance().clear()
+
+
 def _require_positive(cfg: DictConfig, key: str, integer: bool = False, allow_zero: bool = False) -> None:
     v = OmegaConf.select(cfg, key)
     ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
@@ -67,6 +92,10 @@ def validate(cfg: DictConfig) -> None:
     naming the full key, the value and what is allowed."""
     from .pipeline import DTYPES
 
+    kind = OmegaConf.select(cfg, "controller.kind", default="neural")
+    if kind != "neural":
+        raise ConfigError(f"controller={kind!r} is a classical controller and needs no training; "
+                          f"run it with scripts/evaluate.py controller={kind}")
     if not isinstance(cfg.get("seed"), int) or isinstance(cfg.get("seed"), bool) or cfg.seed < 0:
         raise ConfigError(f"seed={cfg.get('seed')!r}: must be a non-negative integer")
     if cfg.get("dtype") not in DTYPES:
@@ -80,6 +109,11 @@ def validate(cfg: DictConfig) -> None:
     _require_positive(cfg, "excitation.n_patterns", integer=True)
     _require_positive(cfg, "excitation.n_sequences", integer=True)
     _require_positive(cfg, "validation_sequences", integer=True)
+    _require_positive(cfg, "controller.train_robots", integer=True)
+    noise = OmegaConf.select(cfg, "controller.start_noise")
+    if not (isinstance(noise, (list, tuple)) or OmegaConf.is_list(noise)) or len(noise) != 3 or not all(
+            isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in noise):
+        raise ConfigError(f"controller.start_noise={noise!r}: must be three non-negative numbers (m, m, rad)")
     for stage in ("identification.series_parallel", "identification.parallel", "controller"):
         d = OmegaConf.to_container(OmegaConf.select(cfg, stage), resolve=True)
         _require_positive(cfg, f"{stage}.epochs", integer=True, allow_zero=True)

@@ -99,11 +99,11 @@ class Kanayama(TrackingController):
             self.name = name
 
     def act(self, k: int, q: torch.Tensor, ref: Reference) -> torch.Tensor:
-        qe = ref.q_ext
-        j = min(k + (1 if self.target == "next" else 0), qe.shape[0] - 1)
-        i = min(k, ref.v.shape[0] - 1)
-        q_r = qe[j].to(q)
-        v_r, w_r = ref.v[i].to(q), ref.omega[i].to(q)
+        qe = ref.q_ext  # (M, 3), or (B, M, 3) for a batch of references
+        j = min(k + (1 if self.target == "next" else 0), qe.shape[-2] - 1)
+        i = min(k, ref.v.shape[-1] - 1)
+        q_r = qe[..., j, :].to(q)
+        v_r, w_r = ref.v[..., i].to(q), ref.omega[..., i].to(q)
         e = robot_frame_error(q_r, q)
         ex, ey, eth = e[..., 0], e[..., 1], e[..., 2]
         v = v_r * torch.cos(eth) + self.K_x * ex
@@ -200,9 +200,9 @@ class NMPC(TrackingController):
         q0 = ca.SX.sym("q0", 3)
         q_ref = ca.SX.sym("q_ref", 3, H)      # q_r(k+1 .. k+H)
         u_ff = ca.SX.sym("u_ff", 2, H)        # feedforward u(k .. k+H-1)
-        u_last = ca.SX.sym("u_last", 2)       # command applied at k-1
+        d_last = ca.SX.sym("d_last", 2)       # u(k-1) - u_ff(k-1), applied at k-1
         # the cost is a sum of squares, J = |r|^2, of these weighted residuals
-        res, q, u_prev = [], q0, u_last
+        res, q, d_prev = [], q0, d_last
         for j in range(H):
             u = U[:, j]
             v, om = (u[0] + u[1]) / 2, (u[0] - u[1]) / L
@@ -211,12 +211,13 @@ class NMPC(TrackingController):
             dth = ca.atan2(ca.sin(d[2]), ca.cos(d[2]))
             scale = w["w_terminal"] if j == H - 1 else 1.0
             res += [math.sqrt(scale * w["w_pos"]) * d[:2], math.sqrt(scale * w["w_theta"]) * dth,
-                    math.sqrt(w["w_u"]) * (u - u_ff[:, j]), math.sqrt(w["w_du"]) * (u - u_prev)]
-            u_prev = u
+                    math.sqrt(w["w_u"]) * (u - u_ff[:, j]),
+                    math.sqrt(w["w_du"]) * ((u - u_ff[:, j]) - d_prev)]
+            d_prev = u - u_ff[:, j]
         r = ca.vertcat(*res)
         x = ca.vec(U)
         J = ca.sumsqr(r)
-        P = ca.vertcat(q0, ca.vec(q_ref), ca.vec(u_ff), u_last)
+        P = ca.vertcat(q0, ca.vec(q_ref), ca.vec(u_ff), d_last)
         nlp = {"x": x, "p": P, "f": J}
         if self.solver_name == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes",
@@ -258,23 +259,32 @@ class NMPC(TrackingController):
             raise ConfigError(f"controller.tracker.Ts={self.Ts} does not match the reference's "
                               f"sample time {ref.Ts}")
         self.solve_times, self.solve_cpu_times = [], []
-        self._ref_q = ref.q_ext.detach().cpu().double().numpy()
-        self._ref_u = _feedforward(ref, self.L).detach().cpu().double().numpy()
         n = int(np.prod(q0.shape[:-1])) if q0.dim() > 1 else 1
-        guess = self._clip(self._window(self._ref_u, 0, self.H))       # (H, 2)
-        self._U = np.repeat(guess[None], n, axis=0)                       # warm starts (B, H, 2)
-        self._u_last = np.zeros((n, 2))
+        # reference poses (B, M, 3) and feedforward (B, M-1, 2) per robot (shared or batched)
+        rq = ref.q_ext.detach().cpu().double().numpy()
+        ru = _feedforward(ref, self.L).detach().cpu().double().numpy()
+        if rq.ndim == 2:
+            rq, ru = rq[None], ru[None]
+        rq, ru = rq.reshape(-1, *rq.shape[-2:]), ru.reshape(-1, *ru.shape[-2:])
+        if rq.shape[0] not in (1, n):
+            raise ValueError(f"NMPC: {rq.shape[0]} references for {n} robots")
+        self._ref_q = np.broadcast_to(rq, (n,) + rq.shape[1:])
+        self._ref_u = np.broadcast_to(ru, (n,) + ru.shape[1:])
+        # warm starts (B, H, 2): the clipped feedforward, before the first solve
+        self._U = np.stack([self._clip(self._window(self._ref_u[b], 0, self.H)) for b in range(n)])
+        self._d_last = np.zeros((n, 2))  # no correction before k = 0
 
     def act(self, k: int, q: torch.Tensor, ref: Reference) -> torch.Tensor:
         qb = q.detach().cpu().double().numpy().reshape(-1, 3)
         if qb.shape[0] != self._U.shape[0]:
             raise ValueError(f"NMPC was reset for {self._U.shape[0]} robots, got {qb.shape[0]}")
-        q_ref = self._window(self._ref_q, k + 1, self.H)
-        u_ff = self._window(self._ref_u, k, self.H)
         out = np.empty((qb.shape[0], 2))
         for b in range(qb.shape[0]):
+            q_ref = self._window(self._ref_q[b], k + 1, self.H)
+            u_ff = self._window(self._ref_u[b], k, self.H)
             out[b] = self._solve_one(b, qb[b], q_ref, u_ff)
-        self._u_last = out.copy()
+            self._d_last[b] = out[b] - u_ff[0]
+
         return torch.as_tensor(out, dtype=q.dtype, device=q.device).reshape(q.shape[:-1] + (2,))
 
     # -- helpers -----------------------------------------------------------------------
@@ -287,7 +297,7 @@ class NMPC(TrackingController):
         return u if self.v_max is None else np.clip(u, -self.v_max, self.v_max)
 
     def _solve_one(self, b: int, q: np.ndarray, q_ref: np.ndarray, u_ff: np.ndarray) -> np.ndarray:
-        p = np.concatenate((q, q_ref.reshape(-1), u_ff.reshape(-1), self._u_last[b]))
+        p = np.concatenate((q, q_ref.reshape(-1), u_ff.reshape(-1), self._d_last[b]))
         x0 = self._U[b].reshape(-1)  # (H, 2) row-major == vec of the (2, H) matrix
         t, c = time.perf_counter(), time.thread_time()
         try:

@@ -7,7 +7,6 @@ d q_m / d u of eq. 38-41. The control is then applied to the real robot.
 """
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 from typing import Callable
 
@@ -110,7 +109,6 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
     opt = make_optimizer(params, cfg)
     res = StageResult()
     res.model_history = []
-    best_state = None
     n = ref.n_steps
     qr1, qr2 = _refs(ref, n)
     bar = tqdm(range(cfg.epochs), desc=f"controller/{stage}", disable=not progress, leave=False,
@@ -124,6 +122,7 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
             q_mon = ro.q if ro.q.dim() == 2 else ro.q.reshape(-1, n + 1, 3)[0]
             r_mon = qr1 if qr1.dim() == 2 else qr1.reshape(-1, n, 3)[0]
             mse = float(pose_sq_error(r_mon, q_mon[1:]).mean())
+            res.record(mse, ep, controller, cfg.keep_best, stage)
             state = None
             if jacobian == "predictor":
                 _, (_, *state) = predictor.record_states(ro.u, ro.q)
@@ -145,21 +144,16 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
         else:
             mse, model_mse = _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n,
                                            opt, frame, params, stage, ep)
-        if not torch.isfinite(torch.tensor(mse)):
-            raise Diverged(stage, ep, f"tracking MSE became {mse}")
-        res.history.append(mse)
+            res.record(mse, ep, controller, cfg.keep_best, stage)
         res.model_history.append(model_mse)
-        if mse < res.best_mse:
-            res.best_mse, res.best_epoch = mse, ep
-            if cfg.keep_best:
-                best_state = copy.deepcopy(controller.state_dict())
         if log is not None:
             log("controller/tracking_mse", mse, ep)
             log("controller/model_mse", model_mse, ep)
         bar.set_postfix(mse=f"{mse:.2e}", refresh=False)
     bar.close()
-    if cfg.keep_best and best_state is not None:
-        controller.load_state_dict(best_state)
+    if cfg.keep_best and res.best_state is not None:
+        controller.load_state_dict(res.best_state)
+    res.best_state = None
     return res
 
 
@@ -193,7 +187,7 @@ def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, 
 
 def _check(loss, params, stage, ep):
     if not torch.isfinite(loss):
-        raise Diverged(stage, ep, f"non-finite loss {float(loss)}")
+        raise Diverged(stage, ep, f"non-finite loss {loss.item()}")
     for p in params:
         if p.grad is not None and not torch.isfinite(p.grad).all():
             raise Diverged(stage, ep, "non-finite gradient")

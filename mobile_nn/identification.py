@@ -8,6 +8,7 @@ state (and, in parallel, at the fed-back pose), as the paper's eq. 15-26 do.
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -21,6 +22,10 @@ from .robot import wrap_angle
 from .signals import ExcitationData
 
 __all__ = ["pose_sq_error", "predictor_mse", "train_predictor", "StageResult"]
+
+
+#: An MSE this large (a robot ~1 km off its path) is divergence, even while still finite.
+DIVERGED_ABOVE = 1e6
 
 
 def pose_sq_error(q_ref: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -44,6 +49,20 @@ class StageResult:
     best_epoch: int = -1
     best_mse: float = float("inf")
     final_mse: float = float("nan")
+    best_state: dict | None = field(default=None, repr=False)
+
+    def record(self, mse: float, epoch: int, module: torch.nn.Module, keep: bool, stage: str) -> None:
+        """Log one epoch's MSE, measured for the weights ``module`` holds right now (so a
+        snapshot taken here is of exactly the weights that scored it)."""
+        if not math.isfinite(mse):
+            raise Diverged(stage, epoch, f"MSE became {mse}")
+        if mse > DIVERGED_ABOVE:
+            raise Diverged(stage, epoch, f"MSE {mse:.3g} exceeded {DIVERGED_ABOVE:g} (m^2 + rad^2)")
+        self.history.append(mse)
+        if mse < self.best_mse:
+            self.best_mse, self.best_epoch = mse, epoch
+            if keep:
+                self.best_state = copy.deepcopy(module.state_dict())
 
 
 def _scaled_loss(predictor: Predictor, q_true, q_pred):
@@ -72,7 +91,6 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
         return res
     params = [p for p in predictor.parameters() if p.requires_grad]
     opt = make_optimizer(params, cfg)
-    best_state = None
     q_target = data.q[..., 1:, :]
     bar = tqdm(range(cfg.epochs), desc=f"predictor/{stage}", disable=not progress, leave=False,
                dynamic_ncols=True)
@@ -83,6 +101,7 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
             pred, (q_in, *state) = predictor.record_states(data.u, data.q, q0=data.q[..., 0, :],
                                                           parallel=parallel)
             mse = float(pose_sq_error(q_target, pred).mean())
+            res.record(mse, ep, predictor, cfg.keep_best, stage)
             T = data.u.shape[-2]
             if cfg.optimizer == "lbfgs":
                 def closure():
@@ -105,22 +124,18 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                 _check_finite(loss, params, stage, ep)
                 opt.step()
         else:
+            # online MSE accumulated while the weights moved: the snapshot is the end-of-epoch one
             mse = _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep)
-        if not torch.isfinite(torch.tensor(mse)):
-            raise Diverged(stage, ep, f"MSE became {mse}")
-        res.history.append(mse)
-        if mse < res.best_mse:
-            res.best_mse, res.best_epoch = mse, ep
-            if cfg.keep_best:
-                best_state = copy.deepcopy(predictor.state_dict())
+            res.record(mse, ep, predictor, cfg.keep_best, stage)
         if log is not None:
             log(f"predictor/{stage}_mse", mse, ep)
         bar.set_postfix(mse=f"{mse:.2e}", refresh=False)
     bar.close()
     final = predictor_mse(predictor, data, parallel)
-    if cfg.keep_best and best_state is not None and final > res.best_mse:
-        predictor.load_state_dict(best_state)
+    if cfg.keep_best and res.best_state is not None and final > res.best_mse:
+        predictor.load_state_dict(res.best_state)
         final = predictor_mse(predictor, data, parallel)
+    res.best_state = None
     res.final_mse = final
     return res
 
@@ -151,7 +166,7 @@ def _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep) -> flo
 
 def _check_finite(loss, params, stage, ep):
     if not torch.isfinite(loss):
-        raise Diverged(stage, ep, f"non-finite loss {float(loss)}")
+        raise Diverged(stage, ep, f"non-finite loss {loss.item()}")
     for p in params:
         if p.grad is not None and not torch.isfinite(p.grad).all():
             raise Diverged(stage, ep, "non-finite gradient")

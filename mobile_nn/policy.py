@@ -215,14 +215,14 @@ class Policy:
             config mapping, or a fixed :class:`~mobile_nn.trajectories.Reference`. A
             trajectory is sampled as far ahead as ``t`` asks; a Reference ends where it ends.
         L: wheel base in metres (informational; kept for exports and simulation).
-        adapt, adapt_lr, adapt_optimizer, frame: online adaptation, as in
-            :class:`~mobile_nn.tracking.NeuralTracker`.
+        adapt, adapt_lr, adapt_optimizer, frame, adapt_error: online adaptation, as in
+            :class:`~mobile_nn.tracking.NeuralTracker` (``adapt_error=None``: its default).
     """
 
     def __init__(self, controller: Controller, predictor: Predictor | None = None, *, Ts: float,
                  trajectory=None, L: float = 0.306, adapt: bool = False, adapt_lr: float = 0.01,
-                 adapt_optimizer: str = "sgd", frame: str = "exact", config: dict | None = None,
-                 run_dir: str | Path | None = None):
+                 adapt_optimizer: str = "sgd", frame: str = "exact", adapt_error: str | None = None,
+                 config: dict | None = None, run_dir: str | Path | None = None):
         if not (isinstance(Ts, (int, float)) and math.isfinite(Ts) and Ts > 0):
             raise ValueError(f"Ts must be a positive finite number, got {Ts!r}")
         if not (isinstance(adapt_lr, (int, float)) and math.isfinite(adapt_lr) and adapt_lr > 0):
@@ -250,8 +250,9 @@ class Policy:
             self._ref = self.trajectory.reference(max(1, int(round(self.trajectory.period / self.Ts))), self.Ts,
                                                   dtype=self.dtype)
         self.adapt = bool(adapt)
+        extra = {} if adapt_error is None else {"adapt_error": adapt_error}
         self.tracker = NeuralTracker(controller, predictor, adapt=self.adapt, adapt_lr=float(adapt_lr),
-                                     adapt_optimizer=adapt_optimizer, frame=frame)
+                                     adapt_optimizer=adapt_optimizer, frame=frame, **extra)
         self._batch: tuple[int, ...] | None = None
         self._last: tuple[int, torch.Tensor] | None = None
 
@@ -298,9 +299,11 @@ class Policy:
         """Start a run: from ``q0`` (3,) for one robot or (B, 3) for a batch (default: the
         trajectory's start pose). Clears the previous control and the predictor's state
         and, when adapting, restores the trained weights."""
-        q = torch.as_tensor(self.start_pose if q0 is None else q0, dtype=self.dtype)
+        q = self._as_tensor(self.start_pose if q0 is None else q0, "q0")
         if q.dim() not in (1, 2) or q.shape[-1] != 3:
             raise ValueError(f"q0 must have shape (3,) or (B, 3), got {tuple(q.shape)}")
+        if not bool(torch.isfinite(q).all()):
+            raise ValueError(f"q0 must be finite, got {q.tolist()}")
         self.tracker.reset(q, self._ref)
         self._batch = tuple(q.shape[:-1])
         self._last = None
@@ -317,15 +320,21 @@ class Policy:
         tensor out (in its dtype), anything else an ndarray."""
         q = self._pose(poses, None, "poses")
         u = self._step(q, t)
-        if isinstance(poses, torch.Tensor):
-            return u.to(poses.dtype if poses.is_floating_point() else self.dtype)
+        if isinstance(poses, torch.Tensor):  # a copy: u is also the next step's u_prev
+            return u.to(poses.dtype if poses.is_floating_point() else self.dtype, copy=True)
         return u.numpy().copy()
 
-    def _pose(self, pose, shape, what) -> torch.Tensor:
+    def _as_tensor(self, x, what) -> torch.Tensor:
+        """A copy (the caller may reuse its buffer; the policy keeps the last pose)."""
         try:
-            q = torch.as_tensor(pose, dtype=self.dtype)
+            if isinstance(x, torch.Tensor):
+                return x.detach().to(self.dtype, copy=True)
+            return torch.tensor(x, dtype=self.dtype)
         except (TypeError, ValueError, RuntimeError):
-            raise ValueError(f"{what} must be numbers, got {type(pose).__name__}") from None
+            raise ValueError(f"{what} must be numbers, got {type(x).__name__}") from None
+
+    def _pose(self, pose, shape, what) -> torch.Tensor:
+        q = self._as_tensor(pose, what)
         if shape is not None:
             if tuple(q.shape) != shape:
                 raise ValueError(f"{what} must have shape {shape} (x, y, theta), got {tuple(q.shape)}"
@@ -373,17 +382,18 @@ class Policy:
 
 
 def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None = None, *,
-                trajectory=None, adapt_optimizer: str = "sgd", frame: str | None = None) -> Policy:
+                trajectory=None, adapt_optimizer: str | None = None, adapt_error: str | None = None,
+                frame: str | None = None) -> Policy:
     """A :class:`Policy` from a run directory of ``scripts/train.py``.
 
     Args:
         run_dir: holds controller.pt, predictor.pt and config.yaml.
         adapt: keep adapting the controller online through the frozen predictor.
-        adapt_lr: learning rate of the online rule (default 0.01, SGD as in the paper).
+        adapt_lr, adapt_optimizer, adapt_error, frame: the online rule; each defaults to
+            the run's ``controller.<key>`` in config.yaml, else 0.01, ``sgd``, the
+            :class:`~mobile_nn.tracking.NeuralTracker` default and ``exact``.
         trajectory: what to follow instead of the run's own trajectory: a Trajectory,
             a registry name, a config mapping, or a fixed Reference.
-        adapt_optimizer: ``sgd`` or ``adam``.
-        frame: gradient form, ``exact`` or ``literal`` (default: the run's controller.frame).
     Raises:
         CheckpointError: missing run directory, files, or checkpoints that do not fit.
         ValueError: bad arguments, or a trajectory that cannot be rebuilt.
@@ -396,9 +406,12 @@ def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None
         if trajectory is None:
             raise CheckpointError(f"{run_dir}/config.yaml has no trajectory section; pass trajectory=")
     ccfg = cfg.get("controller") if isinstance(cfg.get("controller"), dict) else {}
+    pick = lambda given, key, default: given if given is not None else ccfg.get(key, default)
     return Policy(controller, predictor, Ts=robot.Ts, L=robot.L, trajectory=trajectory, adapt=adapt,
-                  adapt_lr=0.01 if adapt_lr is None else adapt_lr, adapt_optimizer=adapt_optimizer,
-                  frame=frame or ccfg.get("frame", "exact"), config=cfg, run_dir=run_dir)
+                  adapt_lr=pick(adapt_lr, "adapt_lr", 0.01),
+                  adapt_optimizer=pick(adapt_optimizer, "adapt_optimizer", "sgd"),
+                  adapt_error=pick(adapt_error, "adapt_error", None),
+                  frame=pick(frame, "frame", "exact"), config=cfg, run_dir=run_dir)
 
 
 # ---------------------------------------------------------------------------- export

@@ -183,6 +183,10 @@ class UnicycleTrackingEnv(gym.Env):
         return self._core.robot.Ts
 
     @property
+    def L(self) -> float:
+        return self._core.robot.L
+
+    @property
     def v_max(self) -> float:
         return self._core.v_max
 
@@ -268,6 +272,14 @@ class UnicycleTrackingVecEnv(VectorEnv):
     @property
     def Ts(self) -> float:
         return self._core.robot.Ts
+
+    @property
+    def L(self) -> float:
+        return self._core.robot.L
+
+    @property
+    def v_max(self) -> float:
+        return self._core.v_max
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
         if isinstance(seed, (list, tuple)):

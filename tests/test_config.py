@@ -1,0 +1,166 @@
+"""Hydra configs: every group option composes, validates and builds; bad input fails cleanly."""
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from _util import run_train
+from mobile_nn.app import build_parts, validate
+from mobile_nn.errors import ConfigError
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+GROUPS = ("robot", "excitation", "predictor", "identification", "controller", "trajectory", "experiment")
+
+
+def _train_groups():
+    """Config groups of the training config: the group entries of conf/config.yaml's defaults."""
+    from omegaconf import OmegaConf
+
+    groups = []
+    for entry in OmegaConf.to_container(OmegaConf.load(CONF / "config.yaml"))["defaults"]:
+        if isinstance(entry, dict):
+            groups += [k.split(" ")[-1].split("@")[0].lstrip("/") for k in entry]
+    return [g for g in groups if not g.startswith(("hydra", "override"))]
+
+
+def _options():
+    out = []
+    for g in _train_groups():
+        for f in sorted((CONF / g).glob("*.yaml")):
+            out.append((g, f.stem))
+    return out
+
+
+OPTIONS = _options()
+
+
+def _compose(*overrides, hydra_cfg=False):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("config", overrides=list(overrides), return_hydra_config=hydra_cfg)
+
+
+def test_every_group_has_options():
+    assert set(GROUPS) <= set(_train_groups()), _train_groups()
+    groups = {g for g, _ in OPTIONS}
+    assert set(GROUPS) <= groups, groups
+    assert ("experiment", "smoke") in OPTIONS and ("experiment", "paper") in OPTIONS
+
+
+@pytest.mark.parametrize("group, option", OPTIONS, ids=[f"{g}={o}" for g, o in OPTIONS])
+def test_every_option_composes_validates_and_builds(group, option):
+    from mobile_nn.robot import Unicycle
+    from mobile_nn.signals import HybridPRBS
+    from mobile_nn.trajectories import Trajectory
+
+    assert _compose(f"{group}={option}", hydra_cfg=True).hydra.runtime.choices[group] == option
+    cfg = _compose(f"{group}={option}")
+    if group == "controller" and cfg.controller.get("kind", "neural") != "neural":
+        # classical controllers need no training: train.py refuses them in one line
+        with pytest.raises(ConfigError, match="evaluate.py"):
+            validate(cfg)
+        return
+    validate(cfg)
+    parts = build_parts(cfg)
+    assert isinstance(parts.robot, Unicycle)
+    assert isinstance(parts.excitation, HybridPRBS)
+    assert isinstance(parts.trajectory, Trajectory)
+    assert callable(parts.make_predictor) and callable(parts.make_controller)
+
+
+def test_default_composition():
+    cfg = _compose(hydra_cfg=True)
+    choices = cfg.hydra.runtime.choices
+    assert choices["predictor"] == "elman"
+    assert choices["trajectory"] == "lemniscate"
+    assert choices["experiment"] is None
+    assert cfg.predictor._target_.endswith("ModifiedElman")
+    assert cfg.trajectory._target_.endswith("Lemniscate")
+    assert cfg.seed == 0 and cfg.dtype == "float64"
+
+
+def test_paper_experiment():
+    cfg = _compose("experiment=paper")
+    sp, par = cfg.identification.series_parallel, cfg.identification.parallel
+    assert sp.epochs == 1900 and par.epochs == 3357
+    assert sp.lr == pytest.approx(0.1) and par.lr == pytest.approx(0.1)
+    assert sp.optimizer == par.optimizer == "sgd"
+    assert sp.mode == par.mode == "per_pattern"
+    assert cfg.controller.epochs == 5329
+    assert cfg.controller.lr == pytest.approx(0.1)
+    assert cfg.excitation.n_sequences == 1
+    assert cfg.predictor.context_gain_max is None
+    validate(cfg)
+
+
+def test_smoke_experiment_is_small():
+    cfg = _compose("experiment=smoke")
+    assert cfg.identification.series_parallel.epochs <= 10
+    assert cfg.controller.epochs <= 10
+
+
+@pytest.mark.parametrize("override, key", [
+    ("robot.Ts=0", "robot.Ts"), ("robot.L=-1", "robot.L"), ("seed=-1", "seed"), ("dtype=float16", "dtype"),
+    ("controller.lr=0", "controller.lr"), ("identification.parallel.epochs=-2", "identification.parallel.epochs"),
+    ("identification.series_parallel.optimizer=rmsprop", "identification.series_parallel"),
+    ("threads=0", "threads"),
+])
+def test_validate_names_the_key(override, key):
+    cfg = _compose("experiment=smoke", override)
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate(cfg)
+
+
+@pytest.mark.parametrize("override, key", [
+    ("predictor.hidden=0", "predictor"), ("controller.model.hidden=0", "controller.model"),
+    ("predictor.features=nope", "predictor"), ("excitation.n_patterns=1", "excitation"),
+    ("trajectory.period=-1", "trajectory"),
+])
+def test_build_parts_names_the_key(override, key):
+    cfg = _compose("experiment=smoke", override)
+    # whichever stage catches it first (validate or build_parts) must name the key
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate(cfg)
+        build_parts(cfg)
+
+
+# ---------------------------------------------------------------- the command line
+BAD = [
+    ("predictor=nope", "predictor"),
+    ("robot.Ts=0", "robot.Ts"),
+    ("robot.Ts=-0.1", "robot.Ts"),
+    ("robot.L=0", "robot.L"),
+    ("identification.series_parallel.epochs=-1", "identification.series_parallel.epochs"),
+    ("controller.epochs=-5", "controller.epochs"),
+    ("controller.lr=0", "controller.lr"),
+    ("identification.parallel.lr=-1", "identification.parallel.lr"),
+    ("predictor.hidden=0", "predictor.hidden"),
+    ("controller.model.hidden=0", "controller.model.hidden"),
+    ("trajectory=nope", "trajectory"),
+    ("seed=-1", "seed"),
+    ("dtype=float16", "dtype"),
+]
+
+
+@pytest.mark.parametrize("override, key", BAD, ids=[o for o, _ in BAD])
+def test_bad_input_fails_with_one_line(tmp_path, override, key):
+    run_dir = tmp_path / "run"
+    proc = run_train(run_dir, "experiment=smoke", override, timeout=120)
+    assert proc.returncode != 0
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert key in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
+    if run_dir.exists():
+        names = {p.name for p in run_dir.iterdir()}
+        assert "metrics.json" not in names and "predictor.pt" not in names, names
+
+
+def test_explicit_defaults_run(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = run_train(run_dir, "predictor=elman", "trajectory=lemniscate", "experiment=smoke")
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "Traceback" not in proc.stderr
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["status"] == "ok"
+    assert (run_dir / "predictor.pt").is_file() and (run_dir / "controller.pt").is_file()

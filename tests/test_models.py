@@ -1,0 +1,267 @@
+"""The modified Elman predictor (eq. 10-13) and the MLP controller (eq. 27-31)."""
+import math
+
+import pytest
+import torch
+
+from mobile_nn.models import MLPController, ModifiedElman, Predictor
+from mobile_nn.models.mlp import INPUTS
+
+F64 = torch.float64
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def _bipolar(x):
+    return 2.0 / (1.0 + torch.exp(-x)) - 1.0
+
+
+def _sequence(S=3, T=20, seed=11, q0=(0.75, -0.1, math.pi / 2)):
+    g = _gen(seed)
+    u = -0.4 + 1.8 * torch.rand((S, T, 2), generator=g, dtype=F64)
+    q = torch.tensor(q0, dtype=F64) + 0.3 * torch.randn((S, T + 1, 3), generator=g, dtype=F64)
+    return u, q
+
+
+# ---------------------------------------------------------------- Elman predictor
+def test_elman_default_is_5_6_6_3(scaling):
+    p = ModifiedElman(scaling, generator=_gen())
+    assert p.VH.shape == (6, 5)
+    assert p.VC.shape == (6, 6)
+    assert p.W.shape == (3, 6)
+    assert p.Vb.shape == (6,) and p.Wb.shape == (3,)
+    assert p.n_inputs == 5 and p.hidden == 6
+    assert {n for n, _ in p.named_parameters()} == {"VH", "VC", "Vb", "W", "Wb"}
+
+
+def test_alpha_beta_are_fixed_buffers_in_unit_interval(scaling):
+    p = ModifiedElman(scaling, generator=_gen(), context_gain_max=2.0)
+    sd = p.state_dict()
+    assert "alpha" in sd and "beta" in sd
+    params = dict(p.named_parameters())
+    assert "alpha" not in params and "beta" not in params
+    assert sd["alpha"].shape == (6,) and sd["beta"].shape == (6,)
+    for name in ("alpha", "beta"):
+        v = sd[name]
+        assert (v >= 0).all() and (v <= 1).all()
+    assert (p.beta / (1.0 - p.alpha) <= 2.0 + 1e-12).all()
+    assert torch.allclose(p.context_gain(), p.beta / (1.0 - p.alpha))
+
+
+@pytest.mark.parametrize("cap", [0.5, 2.0])
+def test_context_gain_cap_clips_the_free_draw(scaling, cap):
+    free = ModifiedElman(scaling, generator=_gen(3), context_gain_max=None)
+    capped = ModifiedElman(scaling, generator=_gen(3), context_gain_max=cap)
+    assert torch.equal(free.alpha, capped.alpha)
+    assert torch.allclose(capped.beta, torch.minimum(free.beta, cap * (1 - free.alpha)), atol=0)
+    assert (capped.context_gain() <= cap + 1e-12).all()
+
+
+def test_context_gain_cap_binds_for_some_seed(scaling):
+    # without a cap, gains above 2 occur (the paper's free draw); with it they never do
+    gains = torch.cat([ModifiedElman(scaling, generator=_gen(s), context_gain_max=None).context_gain()
+                       for s in range(10)])
+    assert gains.max() > 2.0
+    capped = torch.cat([ModifiedElman(scaling, generator=_gen(s), context_gain_max=2.0).context_gain()
+                        for s in range(10)])
+    assert capped.max() <= 2.0 + 1e-12
+
+
+def test_trig_features_give_six_inputs(scaling):
+    p = ModifiedElman(scaling, features="trig", generator=_gen())
+    assert p.n_inputs == 6 and p.VH.shape == (6, 6)
+    u, q = _sequence(S=2, T=5)
+    x = p.inputs(u, q[:, :5])
+    assert x.shape == (2, 5, 6)
+    assert torch.allclose(x[..., 4], torch.cos(q[:, :5, 2])) and torch.allclose(x[..., 5], torch.sin(q[:, :5, 2]))
+    # periodic in the heading
+    q2 = q.clone()
+    q2[..., 2] += 2 * math.pi
+    s = p.initial_state((2,))
+    assert torch.allclose(p.step(u[:, 0], q[:, 0], s)[0][..., :2], p.step(u[:, 0], q2[:, 0], s)[0][..., :2],
+                          atol=1e-12)
+
+
+def _hand_step(p, u, q_in, hco_prev, h_prev):
+    """Eq. 10-13 written out, with the bipolar sigmoid as printed."""
+    hco = p.alpha * hco_prev + p.beta * h_prev
+    G = torch.cat(((u - p.scaling.u_centre) / p.scaling.u_scale,
+                   (q_in - torch.tensor(p.scaling.q_centre, dtype=F64)) / torch.tensor(p.scaling.q_scale, dtype=F64)),
+                  -1)
+    h = _bipolar(p.VH @ G + p.VC @ hco - p.Vb)
+    O = p.W @ h - p.Wb
+    return q_in + torch.tensor(p.scaling.d_scale, dtype=F64) * O, hco, h
+
+
+def test_context_recurrence_by_hand(scaling):
+    p = ModifiedElman(scaling, generator=_gen(5))
+    u, q = _sequence(S=1, T=15)
+    u, q = u[0], q[0]
+    state = p.initial_state(())
+    assert all(torch.equal(s, torch.zeros(6, dtype=F64)) for s in state)
+    hco_h, h_h = torch.zeros(6, dtype=F64), torch.zeros(6, dtype=F64)
+    with torch.no_grad():
+        for k in range(15):
+            prev_hco, prev_h = state
+            q_m, state = p.step(u[k], q[k], state)
+            # hco(k) = alpha * hco(k-1) + beta * h(k-1)
+            assert torch.allclose(state[0], p.alpha * prev_hco + p.beta * prev_h, atol=1e-14)
+            q_hand, hco_h, h_h = _hand_step(p, u[k], q[k], hco_h, h_h)
+            assert torch.allclose(q_m, q_hand, atol=1e-12)
+            assert torch.allclose(state[0], hco_h, atol=1e-12)
+            assert torch.allclose(state[1], h_h, atol=1e-12)
+    assert h_h.abs().max() > 0  # the context really carried something
+
+
+def test_record_states_fast_path_equals_generic_loop(scaling):
+    p = ModifiedElman(scaling, generator=_gen(1))
+    u, q = _sequence(S=3, T=25)
+    fast_pred, fast_states = p.record_states(u, q)
+    slow_pred, slow_states = Predictor.record_states(p, u, q)
+    assert fast_pred.shape == slow_pred.shape == (3, 25, 3)
+    assert len(fast_states) == len(slow_states) == 3
+    assert torch.allclose(fast_pred, slow_pred, atol=1e-12, rtol=0)
+    for a, b in zip(fast_states, slow_states):
+        assert a.shape == b.shape
+        assert torch.allclose(a, b, atol=1e-12, rtol=0)
+
+
+def test_record_states_parallel_feeds_back_own_output(scaling):
+    p = ModifiedElman(scaling, generator=_gen(2))
+    u, q = _sequence(S=2, T=12)
+    pred, (q_in, hco, h) = p.record_states(u, None, q0=q[:, 0], parallel=True)
+    assert torch.equal(q_in[:, 0], q[:, 0])
+    assert torch.allclose(q_in[:, 1:], pred[:, :-1], atol=0)
+    state = p.initial_state((2,))
+    qk = q[:, 0]
+    with torch.no_grad():
+        for k in range(12):
+            qk, state = p.step(u[:, k], qk, state)
+            assert torch.allclose(pred[:, k], qk, atol=1e-12)
+
+
+def test_step_with_time_axis_reproduces_sequential_predictions(scaling):
+    p = ModifiedElman(scaling, generator=_gen(4))
+    u, q = _sequence(S=2, T=18)
+    pred, (q_in, *state) = p.record_states(u, q)
+    q_hat, _ = p.step(u, q_in, tuple(state))
+    assert q_hat.shape == (2, 18, 3)
+    assert torch.allclose(q_hat, pred, atol=1e-12, rtol=0)
+    # it is the gradient path the trainer uses: it must depend on the weights
+    q_hat.sum().backward()
+    assert p.VH.grad is not None and p.VH.grad.abs().sum() > 0
+
+
+def test_predictor_u_jacobian_matches_central_differences(scaling):
+    p = ModifiedElman(scaling, generator=_gen(6))
+    u, q = _sequence(S=1, T=8)
+    _, (q_in, hco, h) = p.record_states(u, q)
+    k = 5
+    state = (hco[0, k], h[0, k])
+    qk, uk = q_in[0, k], u[0, k].clone()
+    f = lambda uu: p.step(uu, qk, state)[0]
+    J = torch.autograd.functional.jacobian(f, uk)
+    assert J.shape == (3, 2)
+    eps = 1e-6
+    J_fd = torch.empty(3, 2, dtype=F64)
+    with torch.no_grad():
+        for j in range(2):
+            du = torch.zeros(2, dtype=F64)
+            du[j] = eps
+            J_fd[:, j] = (f(uk + du) - f(uk - du)) / (2 * eps)
+    assert torch.allclose(J, J_fd, atol=1e-6, rtol=0)
+    assert J.abs().max() > 1e-4  # not trivially zero
+
+
+@pytest.mark.parametrize("kw, key", [
+    (dict(hidden=0), "predictor.hidden"),
+    (dict(hidden=-3), "predictor.hidden"),
+    (dict(target="nope"), "predictor.target"),
+    (dict(features="nope"), "predictor.features"),
+    (dict(alpha_range=(0.5, 1.5)), "predictor.alpha_range"),
+    (dict(beta_range=(-0.1, 0.5)), "predictor.beta_range"),
+    (dict(context_gain_max=0.0), "predictor.context_gain_max"),
+    (dict(activation="nope"), "activation"),
+])
+def test_elman_invalid_raises(scaling, kw, key):
+    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        ModifiedElman(scaling, **kw)
+
+
+# ---------------------------------------------------------------- MLP controller
+def test_mlp_is_8_11_2(scaling):
+    c = MLPController(scaling, generator=_gen())
+    assert c.n_inputs == 8
+    assert c.V.shape == (11, 8) and c.Vb.shape == (11,)
+    assert c.W.shape == (2, 11) and c.Wb.shape == (2,)
+    assert len(INPUTS["error"]) == len(INPUTS["paper"]) == 8
+    z = torch.randn(4, 8, generator=_gen(1), dtype=F64)
+    assert c(z).shape == (4, 2)
+
+
+def test_mlp_hidden_activation_is_bipolar(scaling):
+    c = MLPController(scaling, generator=_gen())
+    x = torch.linspace(-30, 30, 601, dtype=F64)
+    assert torch.allclose(c.act(x), _bipolar(x), atol=1e-14)
+    z = torch.randn(5, 8, generator=_gen(2), dtype=F64)
+    with torch.no_grad():
+        hc = _bipolar(z @ c.V.T - c.Vb)
+        expected = scaling.u_centre + scaling.u_scale * (hc @ c.W.T - c.Wb)
+        assert torch.allclose(c(z), expected, atol=1e-12)
+
+
+def _rigid(q, phi, t):
+    """Rotate poses by phi about the origin and translate by t (the whole scene)."""
+    c, s = math.cos(phi), math.sin(phi)
+    x = c * q[..., 0] - s * q[..., 1] + t[0]
+    y = s * q[..., 0] + c * q[..., 1] + t[1]
+    return torch.stack((x, y, q[..., 2] + phi), -1)
+
+
+@pytest.mark.parametrize("phi, t", [(0.7, (1.5, -2.0)), (-2.9, (-0.3, 0.4)), (4.0, (10.0, 5.0))])
+def test_error_features_are_invariant_to_rigid_motion(scaling, phi, t):
+    c = MLPController(scaling, inputs="error", generator=_gen())
+    g = _gen(9)
+    q = torch.randn(6, 3, generator=g, dtype=F64)
+    r1 = q + 0.1 * torch.randn(6, 3, generator=g, dtype=F64)
+    r2 = r1 + 0.1 * torch.randn(6, 3, generator=g, dtype=F64)
+    u_prev = torch.randn(6, 2, generator=g, dtype=F64)
+    z = c.features(q, r1, r2, u_prev)
+    zt = c.features(_rigid(q, phi, t), _rigid(r1, phi, t), _rigid(r2, phi, t), u_prev)
+    assert z.shape == (6, 8)
+    assert torch.allclose(z, zt, atol=1e-12)
+    # and they are really robot-frame errors: a world-frame error would change
+    assert not torch.allclose(r1[..., :2] - q[..., :2], _rigid(r1, phi, t)[..., :2] - _rigid(q, phi, t)[..., :2],
+                              atol=1e-3)
+
+
+def test_paper_features_are_absolute(scaling):
+    c = MLPController(scaling, inputs="paper", generator=_gen())
+    q = torch.tensor([[0.2, 0.1, 0.3]], dtype=F64)
+    r1 = torch.tensor([[0.3, 0.2, 0.4]], dtype=F64)
+    u_prev = torch.zeros(1, 2, dtype=F64)
+    z = c.features(q, r1, r1, u_prev)
+    zt = c.features(_rigid(q, 0.5, (1.0, 0.0)), _rigid(r1, 0.5, (1.0, 0.0)), _rigid(r1, 0.5, (1.0, 0.0)), u_prev)
+    assert z.shape == (1, 8)
+    assert not torch.allclose(z, zt)
+
+
+@pytest.mark.parametrize("kw, key", [
+    (dict(hidden=0), "controller.model.hidden"),
+    (dict(hidden=-1), "controller.model.hidden"),
+    (dict(inputs="nope"), "controller.model.inputs"),
+    (dict(activation="nope"), "activation"),
+])
+def test_mlp_invalid_raises(scaling, kw, key):
+    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        MLPController(scaling, **kw)
+
+
+def test_metadata_is_plain(scaling):
+    p = ModifiedElman(scaling, generator=_gen())
+    c = MLPController(scaling, generator=_gen())
+    assert p.metadata()["kind"] == "elman" and p.metadata()["n_inputs"] == 5
+    assert c.metadata()["kind"] == "mlp" and c.metadata()["n_inputs"] == 8
+    assert p.metadata()["scaling"] == scaling.as_dict()
