@@ -13,6 +13,7 @@ step, for use without this package (``scripts/export.py`` is the command line).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import importlib
 import io
 import json
@@ -459,6 +460,16 @@ def _examples(graph: ControllerGraph, batch: int, seed: int = 0):
     return ctrl, pred
 
 
+def _trajectory_description(policy: Policy) -> dict | None:
+    """The followed trajectory as ``{"name": registry name, **parameters}`` (None for a
+    fixed Reference)."""
+    t = policy.trajectory
+    if t is None:
+        return None
+    params = dataclasses.asdict(t) if dataclasses.is_dataclass(t) else {}
+    return json.loads(json.dumps({"name": getattr(t, "name", type(t).__name__), **params}, default=str))
+
+
 def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[str, Any]:
     """What a consumer of an exported file needs besides the graph."""
     dtype = str(next(graph.controller.parameters()).dtype).replace("torch.", "")
@@ -468,7 +479,7 @@ def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[st
                                         "q_ref1": "(B,3) reference pose at k+1", "q_ref2": "(B,3) at k+2",
                                         "u_prev": "(B,2) last command VR, VL (zeros at k=0)",
                                         "u": "(B,2) wheel speeds VR, VL in m/s"},
-          "trajectory": policy.config.get("trajectory") if policy.config else None}
+          "trajectory": _trajectory_description(policy)}
     if graph.predictor is not None:
         md["predictor"] = graph.predictor.metadata()
         md["predictor_inputs"] = list(PREDICTOR_INPUT_NAMES)

@@ -9,7 +9,7 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from hydra.types import RunMode  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
-from mobile_nn.app import check_group_overrides, evaluate_main, report_errors  # noqa: E402
+from mobile_nn.app import precheck, evaluate_main, report_errors  # noqa: E402
 from mobile_nn.errors import ConfigError  # noqa: E402
 
 
@@ -22,7 +22,7 @@ def main(cfg: DictConfig) -> float:
 
 if __name__ == "__main__":
     try:
-        check_group_overrides(sys.argv[1:])
+        precheck("evaluate", sys.argv[1:])
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -250,3 +250,17 @@ def test_policy_step_batch_drives_vector_env(policy_run):
     zero.reset(seed=0)
     ztotal = sum(zero.step(np.zeros((4, 2)))[1] for _ in range(zero.n_steps))
     assert (total > 0.1 * ztotal).all(), (total, ztotal)
+
+
+def test_every_registered_trajectory_runs():
+    from mobile_nn.trajectories import names
+
+    for name in names():
+        if name == "mixed":  # a training-time draw of several trajectories
+            continue
+        env = UnicycleTrackingEnv(trajectory=name)
+        obs, info = env.reset(seed=0)
+        assert env.observation_space.contains(obs), name
+        for _ in range(5):
+            obs, r, term, trunc, info = env.step(np.array([0.2, 0.3], dtype=np.float32))
+            assert np.isfinite(obs).all() and math.isfinite(r), name

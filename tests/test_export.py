@@ -90,6 +90,9 @@ def test_torchscript_matches_pytorch(policy_run, recorded, tmp_path):
     md = json.loads(extra["mobile_nn.json"])
     assert md["format"] == "torchscript" and md["Ts"] == pytest.approx(0.1) and md["L"] == pytest.approx(0.306)
     assert md["inputs"] == list(INPUT_NAMES) and md["predictor"]["hidden"] == recorded["policy"].predictor.hidden
+    from mobile_nn.policy import build_trajectory
+
+    assert build_trajectory(md["trajectory"]) == recorded["policy"].trajectory  # enough to rebuild it
     x = recorded["inputs"]
     with torch.no_grad():
         got = m(*(x[n] for n in INPUT_NAMES))
