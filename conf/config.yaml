@@ -16,6 +16,11 @@ progress: true          # tqdm bar per training stage
 figures: true           # write figures/ (and add them to TensorBoard)
 validation_sequences: 1 # held-out excitation sequences for predictor.validation_*
 objective: tracking.mse # what train.py returns to a sweeper
+resume: null            # a run dir: continue that run where it stopped (its own config)
+checkpoint:
+  every: 25             # epochs between crash-safe stage checkpoints (0: end of stage only)
+debug:
+  kill_after: null      # fault injection for tests, "<stage>:<epoch>": SIGKILL after that checkpoint
 
 hydra:
   run:

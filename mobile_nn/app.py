@@ -212,11 +212,23 @@ def train_main(cfg: DictConfig, out_dir: str | Path) -> float:
     from .pipeline import run_training
 
     out = Path(out_dir)
+    resume = cfg.get("resume")
+    if resume is not None:
+        # continue that run in its own dir with its own resolved config
+        run = Path(str(resume))
+        if not (run / "config.yaml").is_file():
+            raise ConfigError(f"resume={resume}: not a training run dir (no config.yaml)")
+        _cleanup_empty_run(out)
+        out, cfg = run, OmegaConf.load(run / "config.yaml")
+        cfg.resume = None
+        if "debug" in cfg:
+            cfg.debug.kill_after = None  # a fault injected into the first attempt is not repeated
     validate(cfg)
     parts = build_parts(cfg)
-    atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
+    if resume is None:
+        atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
     plain = OmegaConf.to_container(cfg, resolve=True)
-    metrics = run_training(parts, plain, out)
+    metrics = run_training(parts, plain, out, resume=resume is not None)
     from .sweep import objective_value
 
     return objective_value(metrics, cfg.get("objective", "tracking.mse"))

@@ -124,13 +124,14 @@ class NMPC(TrackingController):
     minimising over the predicted poses q(k+1..k+H) of ``q(k+1) = q(k) + Ts f(q, u)``::
 
         sum_j  w_pos |p_r(k+j) - p(k+j)|^2 + w_theta wrap(theta_r - theta)^2   (x w_terminal at j = H)
-             + w_u |u(k+j-1) - u_ff(k+j-1)|^2 + w_du |u(k+j-1) - u(k+j-2)|^2
+             + w_u |d(k+j-1)|^2 + w_du |d(k+j-1) - d(k+j-2)|^2,   d = u - u_ff
 
     subject to |V_R|, |V_L| <= v_max, and applies the first move. ``u_ff`` are the
-    reference's feedforward wheel speeds (so the effort term penalises deviation from
-    the nominal motion; on the reference with w_du = 0 the feedforward costs exactly
-    zero); u(k-1) is the
-    command applied at the previous sample (zero before k = 0: the robot starts at rest).
+    reference's feedforward wheel speeds, so both control terms act on the correction d:
+    its size (effort) and its change from sample to sample (rate); d(k-1) is the
+    correction applied at the previous sample (zero before k = 0). On the reference the
+    feedforward costs exactly zero, so zero tracking error stays zero (a plain rate term
+    on u would fight the changing feedforward and leave a small steady error).
     The position error is world-frame (its norm equals the robot-frame one). Reference
     samples past the end of ``ref.q_ext`` are held at the last one.
 
@@ -284,7 +285,6 @@ class NMPC(TrackingController):
             u_ff = self._window(self._ref_u[b], k, self.H)
             out[b] = self._solve_one(b, qb[b], q_ref, u_ff)
             self._d_last[b] = out[b] - u_ff[0]
-
         return torch.as_tensor(out, dtype=q.dtype, device=q.device).reshape(q.shape[:-1] + (2,))
 
     # -- helpers -----------------------------------------------------------------------

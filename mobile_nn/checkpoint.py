@@ -90,3 +90,68 @@ def load_into(model: torch.nn.Module, payload: dict, path="checkpoint") -> None:
             raise CheckpointError(f"{path} does not fit the model: {k} has shape {tuple(v.shape)} "
                                   f"in the file but {tuple(own[k].shape)} in the config")
     model.load_state_dict(sd)
+
+
+class StageCheckpoint:
+    """Crash-safe progress of one training stage: model and optimiser state, the epoch,
+    the MSE history and best-so-far weights, and torch's RNG state, written atomically
+    every ``every`` epochs and when the stage finishes. ``resume=True`` continues from
+    what is on disk.
+
+    Args:
+        path: the stage's checkpoint file.
+        every: epochs between writes (0: only at the end of the stage).
+        resume: read an existing checkpoint before training.
+        kill_after: fault injection for tests: SIGKILL this process right after the
+            checkpoint of this epoch is written (None: off).
+    """
+
+    def __init__(self, path, every: int = 25, resume: bool = False, kill_after: int | None = None):
+        self.path, self.every, self.resume, self.kill_after = Path(path), int(every), resume, kill_after
+
+    def load(self) -> dict | None:
+        if not (self.resume and self.path.is_file()):
+            return None
+        return load_checkpoint(self.path)
+
+    def restore(self, model, opt, res) -> int:
+        """Load saved progress into model/optimizer/result; return the first epoch to run."""
+        st = self.load()
+        if st is None:
+            return 0
+        model.load_state_dict(st["state_dict"])
+        if opt is not None and st.get("optimizer") is not None:
+            opt.load_state_dict(st["optimizer"])
+        res.history = list(st["history"])
+        if hasattr(res, "model_history"):
+            res.model_history = list(st.get("model_history", []))
+        res.best_mse, res.best_epoch = float(st["best_mse"]), int(st["best_epoch"])
+        res.best_state = st.get("best_state")
+        if st.get("rng") is not None:
+            torch.set_rng_state(st["rng"])
+        return int(st["epoch"]) + 1
+
+    def done(self) -> bool:
+        st = self.load()
+        return bool(st and st.get("done"))
+
+    def save(self, epoch: int, model, opt, res, done: bool = False) -> None:
+        payload = {"state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
+                   "metadata": model.metadata() if hasattr(model, "metadata") else {},
+                   "optimizer": None if opt is None else opt.state_dict(), "epoch": int(epoch),
+                   "history": [float(h) for h in res.history], "best_mse": float(res.best_mse),
+                   "best_epoch": int(res.best_epoch), "best_state": res.best_state, "done": bool(done),
+                   "rng": torch.get_rng_state()}
+        if hasattr(res, "model_history"):
+            payload["model_history"] = [float(h) for h in res.model_history]
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        atomic_write_bytes(self.path, buf.getvalue())
+
+    def after_epoch(self, epoch: int, model, opt, res) -> None:
+        if self.every > 0 and (epoch + 1) % self.every == 0:
+            self.save(epoch, model, opt, res)
+            if self.kill_after is not None and epoch >= self.kill_after:
+                import signal
+
+                os.kill(os.getpid(), signal.SIGKILL)

@@ -86,7 +86,7 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
                      ref: Reference, q0: torch.Tensor, cfg: StageConfig, frame: str = "exact",
                      jacobian: str = "predictor",
                      log: Callable[[str, float, int], None] | None = None,
-                     progress: bool = True, stage: str = "controller") -> StageResult:
+                     progress: bool = True, stage: str = "controller", checkpoint=None) -> StageResult:
     """Train ``controller`` online through the frozen ``predictor`` (or, as an ablation,
     through the differentiable plant itself with ``jacobian='plant'``).
 
@@ -111,8 +111,9 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
     res.model_history = []
     n = ref.n_steps
     qr1, qr2 = _refs(ref, n)
-    bar = tqdm(range(cfg.epochs), desc=f"controller/{stage}", disable=not progress, leave=False,
-               dynamic_ncols=True)
+    start = checkpoint.restore(controller, opt, res) if checkpoint is not None else 0
+    bar = tqdm(range(start, cfg.epochs), desc=f"controller/{stage}", disable=not progress, leave=False,
+               dynamic_ncols=True, initial=start, total=cfg.epochs)
     for ep in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, ep)
@@ -150,6 +151,8 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
             log("controller/tracking_mse", mse, ep)
             log("controller/model_mse", model_mse, ep)
         bar.set_postfix(mse=f"{mse:.2e}", refresh=False)
+        if checkpoint is not None:
+            checkpoint.after_epoch(ep, controller, opt, res)
     bar.close()
     if cfg.keep_best and res.best_state is not None:
         controller.load_state_dict(res.best_state)

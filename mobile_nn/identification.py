@@ -74,7 +74,7 @@ def _scaled_loss(predictor: Predictor, q_true, q_pred):
 
 def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig, parallel: bool,
                     stage: str, log: Callable[[str, float, int], None] | None = None,
-                    progress: bool = True) -> StageResult:
+                    progress: bool = True, checkpoint=None) -> StageResult:
     """Train ``predictor`` in place for one stage and return its MSE history.
 
     Args:
@@ -84,6 +84,8 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
         parallel: False for series-parallel, True for parallel.
         stage: name used in the progress bar, logs and error messages.
         log: called as ``log(tag, value, epoch)`` once per epoch.
+        checkpoint: a :class:`~mobile_nn.checkpoint.StageCheckpoint` to resume from and
+            write progress to (None: no checkpoints).
     """
     res = StageResult()
     if cfg.epochs == 0:
@@ -92,8 +94,9 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
     params = [p for p in predictor.parameters() if p.requires_grad]
     opt = make_optimizer(params, cfg)
     q_target = data.q[..., 1:, :]
-    bar = tqdm(range(cfg.epochs), desc=f"predictor/{stage}", disable=not progress, leave=False,
-               dynamic_ncols=True)
+    start = checkpoint.restore(predictor, opt, res) if checkpoint is not None else 0
+    bar = tqdm(range(start, cfg.epochs), desc=f"predictor/{stage}", disable=not progress, leave=False,
+               dynamic_ncols=True, initial=start, total=cfg.epochs)
     for ep in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, ep)
@@ -130,6 +133,8 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
         if log is not None:
             log(f"predictor/{stage}_mse", mse, ep)
         bar.set_postfix(mse=f"{mse:.2e}", refresh=False)
+        if checkpoint is not None:
+            checkpoint.after_epoch(ep, predictor, opt, res)
     bar.close()
     final = predictor_mse(predictor, data, parallel)
     if cfg.keep_best and res.best_state is not None and final > res.best_mse:

@@ -14,9 +14,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .checkpoint import save_checkpoint, save_npz, write_json
+from .checkpoint import StageCheckpoint, save_checkpoint, save_npz, write_json
 from .control import closed_loop, train_controller
-from .identification import pose_sq_error, predictor_mse, train_predictor
+from .errors import Diverged
+from .identification import StageResult, pose_sq_error, predictor_mse, train_predictor
 from .metrics import tracking_metrics
 from .models.base import Controller, Predictor
 from .optim import StageConfig
@@ -60,10 +61,13 @@ def stage_config(d: dict) -> StageConfig:
     return StageConfig(**{k: d[k] for k in keys if k in d})
 
 
-def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
+def run_training(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = False) -> dict:
     """Run identification and controller training, evaluate, write every output.
 
-    Returns the metrics dict (also written to ``out_dir/metrics.json``).
+    Each stage writes crash-safe checkpoints under ``out_dir/checkpoints``; with
+    ``resume=True`` finished stages are loaded and an interrupted one continues from its
+    last checkpoint, giving the same numbers as an uninterrupted run. Returns the metrics
+    dict (also written to ``out_dir/metrics.json``, with ``status`` ok, diverged or error).
     """
     out = Path(out_dir)
     t_start = time.perf_counter()
@@ -74,9 +78,29 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
     robot = parts.robot
     ident = cfg["identification"]
     ccfg = cfg["controller"]
+    every = int((cfg.get("checkpoint") or {}).get("every", 25))
+    kill = (cfg.get("debug") or {}).get("kill_after")
     logger = Logger(out / "tb")
     timing = {}
     metrics: dict = {"seed": int(cfg["seed"]), "status": "ok"}
+
+    def stage(name, model, train):
+        """Run (or, on resume, reload or continue) one training stage."""
+        kill_ep = int(kill.split(":")[1]) if kill and kill.split(":")[0] == name else None
+        ck = StageCheckpoint(out / "checkpoints" / f"{name}.pt", every, resume, kill_ep)
+        saved = ck.load()
+        if saved is not None and saved.get("done"):
+            model.load_state_dict(saved["state_dict"])
+            res = StageResult(history=list(saved["history"]), best_epoch=int(saved["best_epoch"]),
+                              best_mse=float(saved["best_mse"]))
+            res.model_history = list(saved.get("model_history", []))
+            return res
+        t = time.perf_counter()
+        res = train(ck)
+        timing[name] = time.perf_counter() - t
+        ck.save(len(res.history) - 1, model, None, res, done=True)
+        return res
+
     try:
         # ---------------------------------------------------------------- identification
         t = time.perf_counter()
@@ -87,15 +111,14 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
         scaling = Scaling.from_design(parts.excitation.u_range, parts.excitation.box, robot.Ts, robot.L,
                                       q_data=data.q)
         predictor = parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
-        t = time.perf_counter()
-        sp = train_predictor(predictor, data, stage_config(ident["series_parallel"]), parallel=False,
-                             stage="series_parallel", log=logger.scalar, progress=progress)
-        timing["series_parallel"] = time.perf_counter() - t
-        metrics["predictor.series_parallel_mse_stage1"] = sp.final_mse
-        t = time.perf_counter()
-        par = train_predictor(predictor, data, stage_config(ident["parallel"]), parallel=True,
-                              stage="parallel", log=logger.scalar, progress=progress)
-        timing["parallel"] = time.perf_counter() - t
+        sp = stage("series_parallel", predictor, lambda ck: train_predictor(
+            predictor, data, stage_config(ident["series_parallel"]), parallel=False, stage="series_parallel",
+            log=logger.scalar, progress=progress, checkpoint=ck))
+        metrics["predictor.series_parallel_mse_stage1"] = sp.final_mse if math.isfinite(sp.final_mse) else \
+            predictor_mse(predictor, data, parallel=False)
+        par = stage("parallel", predictor, lambda ck: train_predictor(
+            predictor, data, stage_config(ident["parallel"]), parallel=True, stage="parallel",
+            log=logger.scalar, progress=progress, checkpoint=ck))
         metrics.update({
             "predictor.series_parallel_mse": predictor_mse(predictor, data, parallel=False),
             "predictor.parallel_mse": predictor_mse(predictor, data, parallel=True),
@@ -121,13 +144,11 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
             q0_train = _start_poses(q0, int(ccfg.get("train_robots", 1)), ccfg.get("start_noise", [0, 0, 0]),
                                     g_ctrl)
         before = {k: v.clone() for k, v in predictor.state_dict().items()}
-        t = time.perf_counter()
-        ctrl = train_controller(controller, predictor, robot, ref_train, q0_train, stage_config(ccfg),
-                                frame=ccfg.get("frame", "exact"), jacobian=ccfg.get("jacobian", "predictor"),
-                                log=logger.scalar, progress=progress)
-        timing["controller"] = time.perf_counter() - t
-        frozen_ok = all(torch.equal(before[k], v) for k, v in predictor.state_dict().items())
-        if not frozen_ok:
+        ctrl = stage("controller", controller, lambda ck: train_controller(
+            controller, predictor, robot, ref_train, q0_train, stage_config(ccfg),
+            frame=ccfg.get("frame", "exact"), jacobian=ccfg.get("jacobian", "predictor"),
+            log=logger.scalar, progress=progress, checkpoint=ck))
+        if not all(torch.equal(before[k], v) for k, v in predictor.state_dict().items()):
             raise RuntimeError("the predictor changed during controller training; it must stay frozen")
 
         # ---------------------------------------------------------------- evaluation
@@ -137,7 +158,7 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
         metrics["controller.train_mse"] = float(pose_sq_error(ref.q[1:], q_m).mean())
         metrics["controller.best_epoch"] = ctrl.best_epoch
         metrics["controller.epochs"] = len(ctrl.history)
-        tm = tracking_metrics(ref.q, ro.q[...], ro.u, period_steps=ref.period_steps)
+        tm = tracking_metrics(ref.q, ro.q, ro.u, period_steps=ref.period_steps)
         finite = tm.pop("finite", True)
         metrics.update({f"tracking.{k}": v for k, v in tm.items()})
         if not finite:
@@ -153,6 +174,13 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
             t = time.perf_counter()
             _figures(out, logger, robot, data, predictor, sp, par, ctrl, ref, ro)
             timing["figures"] = time.perf_counter() - t
+    except Diverged as e:
+        metrics.update({"status": "diverged", "diverged.stage": e.stage, "diverged.step": e.step,
+                        "diverged.reason": e.why})
+        raise
+    except Exception as e:
+        metrics.update({"status": "error", "error": f"{type(e).__name__}: {e}"})
+        raise
     finally:
         timing["total"] = time.perf_counter() - t_start
         metrics.update({f"timing_s.{k}": v for k, v in timing.items()})
@@ -164,7 +192,7 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path) -> dict:
                            {k.replace(".", "/", 1): v for k, v in metrics.items()
                             if k.startswith(("tracking.", "predictor.", "controller."))})
         logger.close()
-    write_json(out / "metrics.json", metrics)
+        write_json(out / "metrics.json", metrics)
     return metrics
 
 

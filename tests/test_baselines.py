@@ -6,9 +6,9 @@ mobile_nn.metrics.tracking_metrics (reproduce with ``python -m mobile_nn.baselin
 
     feedforward only (all gains 0)   2.358e-1
     Kanayama, default gains          1.345e-4
-    NMPC H=8, unbounded              9.503e-5
+    NMPC H=8, unbounded              9.420e-5
     Kanayama, v_max = 0.8            9.849e-1   (the reference needs up to 1.345 m/s)
-    NMPC H=8, v_max = 0.8            1.337e-1
+    NMPC H=8, v_max = 0.8            1.337e-1   (H=5: 1.646e-1, H=10: 1.177e-1)
 
 Everything is deterministic float64 arithmetic (the NMPC up to solver tolerance), so the
 thresholds below sit 1.5x above the measured values: loose enough for another BLAS or
@@ -159,8 +159,8 @@ def _has_casadi() -> bool:
 
 pytestmark_nmpc = pytest.mark.skipif(not _has_casadi(), reason="the NMPC baseline needs casadi==3.8.2")
 
-NMPC_MSE_H = {5: 9.941e-5, 8: 9.503e-5, 10: 9.487e-5}  # measured, unbounded
-NMPC_MSE_VMAX = 1.337e-1     # measured, H = 8, v_max = 0.8
+NMPC_MSE_H = {5: 1.025e-4, 8: 9.420e-5, 10: 9.303e-5}  # measured, unbounded
+NMPC_MSE_VMAX = {5: 1.646e-1, 10: 1.177e-1}  # measured, v_max = 0.8
 KANAYAMA_MSE_VMAX = 9.849e-1  # measured, default gains, v_max = 0.8
 
 
@@ -178,6 +178,16 @@ def test_nmpc_beats_kanayama_on_the_lemniscate(lemniscate, horizon):
 
 
 @pytestmark_nmpc
+def test_nmpc_zero_error_stays_zero(lemniscate):
+    """The control terms act on the deviation from the feedforward, so on the reference the
+    feedforward is the (zero-cost) optimum: exact tracking up to solver tolerance."""
+    plant, ref, _ = lemniscate
+    _, ep = _mse(NMPC(horizon=8), lemniscate, q0=ref.q[0].clone())
+    e = robot_frame_error(torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q))
+    assert float(e.abs().max()) < 1e-9
+
+
+@pytestmark_nmpc
 @pytest.mark.parametrize("horizon", [5, 10])
 def test_nmpc_honours_a_tight_wheel_speed_bound(lemniscate, horizon):
     """v_max = 0.8 m/s is below what the reference needs (1.345 m/s): the bound is active for
@@ -186,7 +196,7 @@ def test_nmpc_honours_a_tight_wheel_speed_bound(lemniscate, horizon):
     mse, ep = _mse(nm, lemniscate)
     assert abs(ep.u).max() <= 0.8 + 1e-9
     assert (abs(ep.u) > 0.8 - 1e-6).any()  # the bound is active
-    assert mse < 1.5 * NMPC_MSE_VMAX and mse < KANAYAMA_MSE_VMAX / 4, mse
+    assert mse < 1.5 * NMPC_MSE_VMAX[horizon] and mse < KANAYAMA_MSE_VMAX / 4, mse
     assert isinstance(nm.failures, int)
 
 
