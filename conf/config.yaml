@@ -6,6 +6,7 @@ defaults:
   - predictor: elman
   - identification: default
   - controller: mlp
+  - jacobian: predictor
   - trajectory: lemniscate
   - experiment: null
 

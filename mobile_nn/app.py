@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write_bytes
@@ -110,6 +111,7 @@ def validate(cfg: DictConfig) -> None:
     _require_positive(cfg, "excitation.n_sequences", integer=True)
     _require_positive(cfg, "validation_sequences", integer=True)
     _require_positive(cfg, "controller.train_robots", integer=True)
+    _require_positive(cfg, "controller.horizon", integer=True)
     noise = OmegaConf.select(cfg, "controller.start_noise")
     if not (isinstance(noise, (list, tuple)) or OmegaConf.is_list(noise)) or len(noise) != 3 or not all(
             isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in noise):
@@ -266,23 +268,28 @@ def load_run_models(run_dir: str | Path):
     return models[0], models[1]
 
 
-def make_tracker(ccfg: DictConfig, run_dir, name: str | None = None):
-    """The TrackingController a ``controller`` config describes."""
+def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "controller"):
+    """The TrackingController that ``cfg.<key>`` describes (the root config is passed so
+    that a controller config can interpolate e.g. ``${robot.L}``)."""
     from .tracking import NeuralTracker
 
+    ccfg = OmegaConf.select(cfg, key)
     kind = ccfg.get("kind", "neural")
     if kind == "neural":
         if run_dir is None:
             raise ConfigError("run=null: the neural controller needs run=<training run dir>")
         predictor, controller = load_run_models(run_dir)
-        if not (isinstance(ccfg.get("adapt_lr", 0.01), (int, float)) and ccfg.get("adapt_lr", 0.01) > 0):
-            raise ConfigError(f"controller.adapt_lr={ccfg.get('adapt_lr')!r}: must be a positive number")
-        return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)),
-                             adapt_lr=float(ccfg.get("adapt_lr", 0.01)),
-                             adapt_optimizer=ccfg.get("adapt_optimizer", "sgd"),
-                             frame=ccfg.get("frame", "exact"), name=name,
-                             adapt_error=ccfg.get("adapt_error", "measured"))
-    tracker = _instantiate(OmegaConf.create({"controller": ccfg}), "controller.tracker")
+        lr = ccfg.get("adapt_lr", 0.01)
+        if not (isinstance(lr, (int, float)) and not isinstance(lr, bool) and math.isfinite(lr) and lr > 0):
+            raise ConfigError(f"{key}.adapt_lr={lr!r}: must be a positive number")
+        try:
+            return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)), adapt_lr=float(lr),
+                                 adapt_optimizer=ccfg.get("adapt_optimizer", "sgd"),
+                                 frame=ccfg.get("frame", "exact"), name=name,
+                                 adapt_error=ccfg.get("adapt_error", "measured"))
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+    tracker = _instantiate(cfg, f"{key}.tracker")
     if name:
         tracker.name = name
     return tracker
@@ -307,7 +314,7 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     if getattr(trajectory, "name", "") == "mixed":
         raise ConfigError("trajectory=mixed is for training; evaluate on a named trajectory")
     torch.set_num_threads(int(cfg.get("threads", 1)))
-    tracker = make_tracker(cfg.controller, cfg.get("run"))
+    tracker = make_tracker(cfg, cfg.get("run"))
     atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
     ep = evaluate(tracker, robot, trajectory, scenario, dtype=DTYPES[cfg.dtype], progress=bool(cfg.progress))
     metrics = episode_metrics(ep)
@@ -321,3 +328,103 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     finally:
         logger.close()
     return float(metrics["tracking.mse"]) if metrics["status"] == "ok" else math.inf
+
+
+def _compose_train(overrides: list[str]) -> DictConfig:
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            return compose("config", overrides=list(overrides))
+    except Exception as e:
+        raise ConfigError(f"train_overrides: {str(e).splitlines()[0]}") from None
+    finally:
+        GlobalHydra.instance().clear()
+
+
+def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
+    """What ``scripts/compare.py`` runs: train missing neural runs, compare, write tables."""
+    import time
+
+    import torch
+
+    from .comparison import Case, compare, summarise, write_comparison
+    from .pipeline import run_training
+    from .scenarios import Scenario
+
+    out = Path(out_dir)
+    t0 = time.perf_counter()
+    names = list(cfg.controllers)
+    ctrl_dir = CONF_DIR / "controller"
+    for n in names:
+        if n not in ("neural", "neural_adaptive") and not (ctrl_dir / f"{n}.yaml").is_file():
+            known = sorted(["neural", "neural_adaptive"] + [p.stem for p in ctrl_dir.glob("*.yaml") if p.stem != "mlp"])
+            raise ConfigError(f"controllers: unknown controller {n!r}; choose from {', '.join(known)}")
+    cases = []
+    for s in cfg.scenarios:
+        if s not in cfg.scenario_defs:
+            raise ConfigError(f"scenarios: unknown scenario {s!r}; defined: {', '.join(cfg.scenario_defs)}")
+        d = cfg.scenario_defs[s]
+        from .trajectories import get
+
+        plain = OmegaConf.to_container(d, resolve=True)
+        params = plain.get("params") or {}
+        try:
+            traj = get(d.trajectory, **params)
+            knobs = plain.get("knobs") or {}
+            sc = Scenario(name=s, **knobs)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"scenario_defs.{s}: {e}") from None
+        cases.append(Case(s, traj, sc))
+    seeds = [int(x) for x in cfg.seeds]
+    if not seeds:
+        raise ConfigError("seeds: needs at least one seed")
+    torch.set_num_threads(1)
+
+    # neural runs: given, or trained here with the default recipe and that seed
+    given = list(cfg.get("runs") or [])
+    if len(given) > len(seeds):
+        raise ConfigError(f"runs: {len(given)} run dirs for {len(seeds)} seeds")
+    runs = {seeds[i]: Path(str(v)) for i, v in enumerate(given)}
+    if any(n.startswith("neural") for n in names):
+        for seed in seeds:
+            if seed in runs:
+                continue
+            tcfg = _compose_train([*cfg.train_overrides, f"seed={seed}", "figures=false",
+                                   f"progress={str(bool(cfg.progress)).lower()}"])
+            validate(tcfg)
+            run_dir = out / "train" / f"seed{seed}"
+            atomic_write_bytes(run_dir / "config.yaml", OmegaConf.to_yaml(tcfg, resolve=True).encode())
+            print(f"training the neural controller, seed {seed} -> {run_dir}", flush=True)
+            run_training(build_parts(tcfg), OmegaConf.to_container(tcfg, resolve=True), run_dir)
+            runs[seed] = run_dir
+
+    root = OmegaConf.create({"robot": OmegaConf.to_container(cfg.robot, resolve=True)})
+    mlp = OmegaConf.load(ctrl_dir / "mlp.yaml")
+    classical = {n: OmegaConf.load(ctrl_dir / f"{n}.yaml") for n in names if not n.startswith("neural")}
+
+    def factory(name):
+        def make(seed, case):
+            if name in ("neural", "neural_adaptive"):
+                c = OmegaConf.merge(mlp, {"adapt": False},
+                                    cfg.neural_adaptive if name == "neural_adaptive" else {})
+                return make_tracker(OmegaConf.merge(root, {"controller": c}), runs[seed], name=name)
+            c = classical[name].copy()
+            if cfg.tell_classical_v_max and case.scenario.v_max is not None and "v_max" in c.tracker:
+                c.tracker.v_max = case.scenario.v_max
+            return make_tracker(OmegaConf.merge(root, {"controller": c}), None, name=name)
+        return make
+
+    robot = _instantiate(cfg, "robot")
+    results, episodes = compare({n: factory(n) for n in names}, cases, seeds, robot,
+                                progress=(lambda s: print(s, flush=True)) if cfg.progress else None)
+    rows = summarise(results)
+    header = (f"Controllers on each scenario, mean ± std over seeds {seeds} "
+              f"(neural: one training run per seed; scenario noise seeded the same).\n\n")
+    write_comparison(out, rows, results, episodes, header)
+    atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
+    print((out / "comparison.md").read_text())
+    print(f"compare: {time.perf_counter() - t0:.0f} s -> {out}")
+    return float(np.mean([r["tracking_mse_mean"] for r in rows]))

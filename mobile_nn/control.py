@@ -78,17 +78,23 @@ def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> 
 
 def _predict(predictor, plant, jacobian, u, q, state):
     if jacobian == "plant":
-        return plant.step(q, u)
-    return predictor.step(u, q, state)[0]
+        return plant.step(q, u), state
+    return predictor.step(u, q, state)
 
 
 def train_controller(controller: Controller, predictor: Predictor | None, plant: Unicycle,
                      ref: Reference, q0: torch.Tensor, cfg: StageConfig, frame: str = "exact",
                      jacobian: str = "predictor",
                      log: Callable[[str, float, int], None] | None = None,
-                     progress: bool = True, stage: str = "controller", checkpoint=None) -> StageResult:
+                     progress: bool = True, stage: str = "controller", checkpoint=None,
+                     horizon: int = 1) -> StageResult:
     """Train ``controller`` online through the frozen ``predictor`` (or, as an ablation,
     through the differentiable plant itself with ``jacobian='plant'``).
+
+    ``horizon`` H > 1 (batched mode) replaces the paper's greedy one-step loss by the loss
+    summed over an H-step rollout of the frozen model from each visited pose, the
+    controller closing the loop on the model's predictions, backpropagated through the
+    whole rollout (the reference needs H + 1 samples of lookahead).
 
     ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss,
     which shows the controller errors around the reference and not only along one path.
@@ -102,6 +108,12 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
         raise ValueError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")
     if jacobian == "predictor" and predictor is None:
         raise ValueError("controller training through the predictor needs a predictor")
+    if not (isinstance(horizon, int) and horizon >= 1):
+        raise ValueError(f"controller.horizon must be an integer >= 1, got {horizon!r}")
+    if horizon > 1 and cfg.mode != "batched":
+        raise ValueError("controller.horizon > 1 needs controller.mode=batched")
+    if ref.q_ext.shape[-2] < ref.n_steps + horizon + 1:
+        raise ValueError(f"the reference has too little lookahead for controller.horizon={horizon}")
     frozen = [] if predictor is None else list(predictor.parameters())
     for p in frozen:
         p.requires_grad_(False)
@@ -129,13 +141,21 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
                 _, (_, *state) = predictor.record_states(ro.u, ro.q)
             chunks = torch.arange(n).tensor_split(cfg.updates_per_epoch)
             model_sq = 0.0
+            qe = ref.q_ext
             for idx in chunks:
-                q_k = ro.q[..., idx, :]
-                u = controller(controller.features(q_k, qr1[..., idx, :], qr2[..., idx, :], ro.u_prev[..., idx, :]))
+                q_m = ro.q[..., idx, :]
+                up = ro.u_prev[..., idx, :]
                 st = None if state is None else tuple(s[..., idx, :] for s in state)
-                q_m = _predict(predictor, plant, jacobian, u, q_k, st)
-                per_step = model_loss(qr1[..., idx, :], q_m, frame)
-                loss = per_step.mean()
+                loss = 0.0
+                for j in range(horizon):
+                    r1, r2 = qe[..., idx + 1 + j, :], qe[..., idx + 2 + j, :]
+                    u = controller(controller.features(q_m, r1, r2, up))
+                    q_m, st = _predict(predictor, plant, jacobian, u, q_m, st)
+                    loss = loss + model_loss(r1, q_m, frame).mean()
+                    if j == 0:
+                        q_first = q_m
+                    up = u
+                q_m = q_first
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 _check(loss, params, stage, ep)

@@ -139,7 +139,8 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fa
             q0 = q0_train[0]
         else:
             n_steps = int(round(float(ccfg.get("train_periods", 1)) * traj.period / robot.Ts))
-            ref = ref_train = traj.reference(n_steps, robot.Ts, dtype=dtype)
+            lookahead = max(8, int(ccfg.get("horizon", 1)) + 2)
+            ref = ref_train = traj.reference(n_steps, robot.Ts, lookahead=lookahead, dtype=dtype)
             q0 = torch.tensor(traj.start_pose(), dtype=dtype)
             q0_train = _start_poses(q0, int(ccfg.get("train_robots", 1)), ccfg.get("start_noise", [0, 0, 0]),
                                     g_ctrl)
@@ -147,7 +148,7 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fa
         ctrl = stage("controller", controller, lambda ck: train_controller(
             controller, predictor, robot, ref_train, q0_train, stage_config(ccfg),
             frame=ccfg.get("frame", "exact"), jacobian=ccfg.get("jacobian", "predictor"),
-            log=logger.scalar, progress=progress, checkpoint=ck))
+            log=logger.scalar, progress=progress, checkpoint=ck, horizon=int(ccfg.get("horizon", 1))))
         if not all(torch.equal(before[k], v) for k, v in predictor.state_dict().items()):
             raise RuntimeError("the predictor changed during controller training; it must stay frozen")
 

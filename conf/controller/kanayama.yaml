@@ -8,7 +8,6 @@ tracker:
   K_x: 5.0
   K_theta: 8.0
   K_y: null          # null: critically damped K_theta^2 / 4 (= 16)
-  L: 0.306           # m; keep equal to robot.L (controller configs are built on their own,
-                     # so ${robot.L} cannot be interpolated here)
+  L: ${robot.L}      # the nominal model's axle length
   v_max: null        # wheel-speed bound (m/s), the command is scaled down as a whole; null = off
   target: current    # current: q_r(k) with v_r(k), omega_r(k) | next: q_r(k+1) (worse, see docs)

@@ -17,7 +17,8 @@ lr_final: 0.02
 keep_best: true            # keep the epoch with the lowest closed-loop tracking MSE
 updates_per_epoch: 10
 frame: exact               # exact | literal (eq. 42/48 as printed)
-jacobian: predictor        # predictor (the paper) | plant (ablation: true kinematics)
+jacobian: predictor        # predictor (the paper) | plant (ablation: true kinematics); or jacobian=plant
+horizon: 1                 # H-step predictive loss through the frozen model (1 = the paper's greedy loss)
 train_periods: 1
 train_robots: 8            # robots per training rollout; the first starts at q(0)
 start_noise: [0.1, 0.1, 0.3]  # std of the other robots' start-pose offsets (m, m, rad)

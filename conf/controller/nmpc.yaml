@@ -6,8 +6,8 @@ kind: nmpc
 tracker:
   _target_: mobile_nn.baselines.NMPC
   horizon: 8         # steps (>= 1)
-  L: 0.306           # m, nominal model; keep equal to robot.L (not interpolated: controller
-  Ts: 0.1            # s  configs are built on their own; Ts is checked against the reference)
+  L: ${robot.L}      # the nominal model's axle length
+  Ts: ${robot.Ts}
   v_max: null        # wheel-speed bound |V_R|, |V_L| <= v_max (m/s), a hard constraint; null = off
   w_pos: 1.0         # weight of |p_r - p|^2 per predicted step
   w_theta: 1.0       # weight of wrap(theta_r - theta)^2

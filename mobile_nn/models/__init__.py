@@ -1,9 +1,12 @@
 """Networks: predictors (models of the robot) and controllers."""
 from .base import Controller, Predictor
 from .elman import ModifiedElman
+from .gru import GRUPredictor
 from .mlp import MLPController
+from .narx import NARXPredictor
 
-__all__ = ["Controller", "Predictor", "ModifiedElman", "MLPController"]
+__all__ = ["Controller", "Predictor", "ModifiedElman", "GRUPredictor", "NARXPredictor", "MLPController",
+           "from_checkpoint"]
 
 
 def from_checkpoint(payload: dict, path="checkpoint"):
@@ -31,4 +34,5 @@ def from_checkpoint(payload: dict, path="checkpoint"):
 
 
 #: kind -> (class, metadata keys passed to the constructor); other predictors register here
-_EXTRA_BUILDERS: dict = {}
+_EXTRA_BUILDERS: dict = {"gru": (GRUPredictor, ("hidden", "features", "name")),
+                          "narx": (NARXPredictor, ("hidden", "features", "activation", "name"))}
