@@ -1,0 +1,119 @@
+"""compare.py, the ablation predictors and the H-step predictive loss."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from _util import REPO, run_train, train_env
+from mobile_nn.app import load_run_models
+from mobile_nn.control import closed_loop, train_controller
+from mobile_nn.models import MLPController
+from mobile_nn.optim import StageConfig
+from mobile_nn.trajectories import get
+
+COMPARE = REPO / "scripts" / "compare.py"
+
+
+def run_compare(out, *overrides, timeout=300):
+    cmd = [sys.executable, str(COMPARE), *overrides, f"hydra.run.dir={out}", "progress=false"]
+    return subprocess.run(cmd, cwd=REPO, env=train_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def test_compare_writes_rows_for_every_pair(smoke_run, tmp_path):
+    out = tmp_path / "cmp"
+    proc = run_compare(out, "controllers=[neural,neural_adaptive,kanayama,nmpc]",
+                       "scenarios=[paper_lemniscate,lemniscate_noise]", "seeds=[0,1]",
+                       f"runs=[{smoke_run},{smoke_run}]")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads((out / "comparison.json").read_text())
+    assert {(r["controller"], r["scenario"]) for r in rows} == {
+        (c, s) for c in ("neural", "neural_adaptive", "kanayama", "nmpc")
+        for s in ("paper_lemniscate", "lemniscate_noise")}
+    need = {"controller", "scenario", "tracking_mse_mean", "tracking_mse_std", "final_period_position_rmse_mean",
+            "control_effort_mean", "control_smoothness_mean", "step_time_s_mean"}
+    for r in rows:
+        assert need <= set(r), need - set(r)
+        assert r["step_time_s_mean"] > 0 and r["tracking_mse_mean"] >= 0
+    # deterministic controllers on a noise-free scenario: the same number for both seeds
+    kan = next(r for r in rows if r["controller"] == "kanayama" and r["scenario"] == "paper_lemniscate")
+    assert kan["tracking_mse_std"] == 0.0
+    # the noise is seeded per seed: two different draws
+    noisy = next(r for r in rows if r["controller"] == "kanayama" and r["scenario"] == "lemniscate_noise")
+    assert noisy["tracking_mse_std"] > 0
+    runs = json.loads((out / "comparison_runs.json").read_text())
+    assert len(runs) == 4 * 2 * 2
+    assert "| paper_lemniscate | kanayama |" in (out / "comparison.md").read_text()
+    assert (out / "figures" / "compare_paper_lemniscate.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, key", [
+    (["controllers=[neural,pid]"], "pid"),
+    (["scenarios=[mars]"], "mars"),
+    (["seeds=[]"], "seeds"),
+])
+def test_compare_bad_names_one_line(tmp_path, args, key):
+    proc = run_compare(tmp_path / "c", *args)
+    assert proc.returncode != 0
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and key in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("predictor", ["elman_plain", "gru", "narx"])
+def test_ablation_predictors_train_and_reload(tmp_path, predictor):
+    run = tmp_path / predictor
+    proc = run_train(run, "experiment=smoke", f"predictor={predictor}", "figures=false")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["status"] == "ok"
+    pred, ctrl = load_run_models(run)
+    assert pred.metadata()["name"] == predictor
+    if predictor == "elman_plain":
+        assert torch.all(pred.alpha == 0) and torch.all(pred.beta == 1)
+
+
+def test_jacobian_plant_group(tmp_path):
+    run = tmp_path / "plant"
+    proc = run_train(run, "experiment=smoke", "jacobian=plant", "figures=false")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    import yaml
+
+    assert yaml.safe_load((run / "config.yaml").read_text())["controller"]["jacobian"] == "plant"
+
+
+def test_horizon_loss_looks_ahead(robot, scaling):
+    """H = 1 is the paper's one-step loss; H > 1 changes the gradient (it sees further
+    reference samples) and still trains; invalid H is refused."""
+    traj = get("lemniscate")
+    ref = traj.reference(30, robot.Ts)
+    q0 = torch.tensor(traj.start_pose(), dtype=torch.float64)
+    cfg = StageConfig(epochs=3, lr=0.01, keep_best=False)
+    out = {}
+    for H in (1, 3):
+        c = MLPController(scaling, generator=torch.Generator().manual_seed(0))
+        train_controller(c, None, robot, ref, q0, cfg, jacobian="plant", horizon=H, progress=False)
+        out[H] = closed_loop(c, robot, ref, q0).q
+    assert not torch.equal(out[1], out[3])
+    c = MLPController(scaling, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="horizon"):
+        train_controller(c, None, robot, ref, q0, cfg, jacobian="plant", horizon=0, progress=False)
+    with pytest.raises(ValueError, match="lookahead"):
+        train_controller(c, None, robot, ref, q0, cfg, jacobian="plant", horizon=20, progress=False)
+    with pytest.raises(ValueError, match="batched"):
+        train_controller(c, None, robot, ref, q0, StageConfig(epochs=1, mode="per_pattern"), jacobian="plant",
+                         horizon=2, progress=False)
+
+
+def test_horizon_one_equals_default(robot, scaling):
+    traj = get("lemniscate")
+    ref = traj.reference(20, robot.Ts)
+    q0 = torch.tensor(traj.start_pose(), dtype=torch.float64)
+    cfg = StageConfig(epochs=2, lr=0.01, keep_best=False)
+    a = MLPController(scaling, generator=torch.Generator().manual_seed(1))
+    b = MLPController(scaling, generator=torch.Generator().manual_seed(1))
+    train_controller(a, None, robot, ref, q0, cfg, jacobian="plant", progress=False)
+    train_controller(b, None, robot, ref, q0, cfg, jacobian="plant", horizon=1, progress=False)
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
