@@ -23,6 +23,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from mobile_nn.envs import ENV_ID, OBSERVATION, UnicycleTrackingEnv, UnicycleTrackingVecEnv  # noqa: E402
 from mobile_nn.policy import load_policy  # noqa: E402
 from mobile_nn.robot import Unicycle, robot_frame_error, wrap_angle  # noqa: E402
+from mobile_nn.scenarios import Scenario  # noqa: E402
 
 POLICY_RUN_OVERRIDES = ("experiment=smoke", "figures=false", "controller.epochs=60", "controller.train_periods=1")
 
@@ -72,11 +73,22 @@ def _kanayama_inline(L, Ts, K_x=2.0, K_y=8.0, K_theta=4.0):
 
 
 # ---------------------------------------------------------------- API conformance
-@pytest.mark.parametrize("scenario", [None, {"noise_std": [0.05, 0.05, 0.1]}, {"v_max": 1.0}])
+Q0 = [0.75, -0.1, math.pi / 2]  # the lemniscate's start pose
+FULL = {"name": "full", "periods": 0.5, "q0_offset": [0.05, -0.05, 0.1], "noise_std": [0.02, 0.02, 0.05],
+        "v_max": 0.8, "disturbance": {"kind": "random", "std": [0.05, 0.05]},
+        "mismatch": {"L": 0.1, "right_wheel": 0.05, "left_wheel": -0.05},
+        "dynamics": {"kind": "pd", "kd_v": 1.0, "kd_w": 0.5}, "seed": 3}
+
+
+@pytest.mark.parametrize("scenario", [None, {"noise_std": [0.05, 0.05, 0.1]}, {"v_max": 1.0}, FULL,
+                                      Scenario(noise_std=(0.01, 0.01, 0.02), mismatch={"L": 0.1}),
+                                      {"disturbance": {"kind": "step", "value": [0.1, -0.1], "time": 2.0},
+                                       "dynamics": {"kind": "first_order"}}])
 def test_check_env_passes(scenario):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # advisory warnings (unbounded Box, non-normalised actions)
         check_env(UnicycleTrackingEnv(scenario=scenario), skip_render_check=True)
+        check_env(UnicycleTrackingEnv(scenario=scenario, start_noise=[0.1, 0.1, 0.2]), skip_render_check=True)
         env = gymnasium.make(ENV_ID, scenario=scenario)
         check_env(env.unwrapped, skip_render_check=True)
         episode(env, lambda o, i: env.action_space.sample())
@@ -114,34 +126,152 @@ def test_observation_reward_and_truncation():
         env.step(a)
 
 
-def test_actions_are_clipped_to_v_max():
-    env = UnicycleTrackingEnv(scenario={"v_max": 0.5})
+def test_actions_are_clipped_to_the_action_space():
+    env = UnicycleTrackingEnv(v_max=0.5)
     assert env.v_max == 0.5 and float(env.action_space.high[1]) == 0.5
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([9.0, 9.0], dtype=np.float32))
-    q0 = torch.tensor([0.75, -0.1, math.pi / 2], dtype=torch.float64)
+    np.testing.assert_array_equal(info["command"], [0.5, 0.5])
+    np.testing.assert_array_equal(info["applied"], [0.5, 0.5])
+    q0 = torch.tensor(Q0, dtype=torch.float64)
     want = Unicycle().step(q0, torch.tensor([0.5, 0.5], dtype=torch.float64))
     np.testing.assert_allclose(info["pose"], want.numpy(), atol=1e-12)
 
 
+def test_v_max_saturation_bounds_the_applied_wheel_speeds():
+    env = UnicycleTrackingEnv(scenario={"v_max": 0.5})  # the driver saturates; the action space stays 2 m/s
+    assert env.v_max == 2.0 and env.scenario.v_max == 0.5
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    q = torch.tensor(Q0, dtype=torch.float64)
+    saturated = 0
+    for _ in range(30):
+        a = rng.uniform(-2, 2, 2).astype(np.float32)
+        _, _, _, _, info = env.step(a)
+        np.testing.assert_array_equal(info["command"], a.astype(np.float64))
+        np.testing.assert_array_equal(info["applied"], np.clip(a.astype(np.float64), -0.5, 0.5))
+        assert np.abs(info["applied"]).max() <= 0.5
+        saturated += int(np.abs(info["command"]).max() > 0.5)
+        q = Unicycle().step(q, torch.as_tensor(info["applied"]))
+        np.testing.assert_allclose(info["pose"], q.numpy(), atol=1e-12)
+    assert saturated > 10
+
+
 def test_start_noise_is_seeded():
-    env = UnicycleTrackingEnv(scenario={"noise_std": [0.1, 0.1, 0.2]})
+    env = UnicycleTrackingEnv(start_noise=[0.1, 0.1, 0.2])
     p1 = env.reset(seed=5)[1]["pose"]
     p2 = env.reset(seed=5)[1]["pose"]
     p3 = env.reset(seed=6)[1]["pose"]
     np.testing.assert_array_equal(p1, p2)
     assert not np.allclose(p1, p3)
-    assert np.abs(p1 - np.array([0.75, -0.1, math.pi / 2])).max() > 0
+    assert np.abs(p1 - np.array(Q0)).max() > 0
     nominal = UnicycleTrackingEnv().reset(seed=5)[1]["pose"]
-    np.testing.assert_allclose(nominal, [0.75, -0.1, math.pi / 2])
+    np.testing.assert_allclose(nominal, Q0)
+
+
+def test_q0_offset_moves_the_start_pose():
+    env = UnicycleTrackingEnv(scenario={"q0_offset": [0.1, -0.2, 0.3]})
+    _, info = env.reset(seed=0)
+    np.testing.assert_allclose(info["pose"], np.array(Q0) + [0.1, -0.2, 0.3], atol=1e-12)
+    np.testing.assert_array_equal(info["measured_pose"], info["pose"])  # no measurement noise
+
+
+def test_measurement_noise_changes_observations_not_the_true_trajectory():
+    """Same seed and the same open-loop actions: with and without measurement noise the
+    true poses and rewards agree, the observations do not; obs comes from the measured pose."""
+    noisy = UnicycleTrackingEnv(scenario={"noise_std": [0.05, 0.05, 0.1]})
+    clean = UnicycleTrackingEnv()
+    on, i_n = noisy.reset(seed=4)
+    oc, i_c = clean.reset(seed=4)
+    np.testing.assert_array_equal(i_n["pose"], i_c["pose"])
+    assert not np.allclose(on, oc)
+    ref = noisy.reference
+    rng = np.random.default_rng(2)
+    for k in range(40):
+        a = rng.uniform(-0.5, 1.0, 2).astype(np.float32)
+        on, rn, _, _, i_n = noisy.step(a)
+        oc, rc, _, _, i_c = clean.step(a)
+        np.testing.assert_array_equal(i_n["pose"], i_c["pose"])
+        assert rn == rc
+        assert not np.allclose(on, oc) and not np.allclose(i_n["measured_pose"], i_n["pose"])
+        np.testing.assert_array_equal(i_c["measured_pose"], i_c["pose"])
+        qm = torch.as_tensor(i_n["measured_pose"])
+        want = torch.cat((robot_frame_error(ref.q_ext[k + 2], qm), ref.v[k + 1:k + 2], ref.omega[k + 1:k + 2]))
+        np.testing.assert_allclose(on, want.numpy(), rtol=1e-6, atol=1e-6)
+    # seeded from reset(seed=...): the same seed repeats the noise, another one does not
+    m1 = [noisy.reset(seed=9)[1]["measured_pose"], noisy.step(np.ones(2, np.float32))[4]["measured_pose"]]
+    m2 = [noisy.reset(seed=9)[1]["measured_pose"], noisy.step(np.ones(2, np.float32))[4]["measured_pose"]]
+    m3 = noisy.reset(seed=10)[1]["measured_pose"]
+    np.testing.assert_array_equal(np.stack(m1), np.stack(m2))
+    assert not np.allclose(m1[0], m3)
+
+
+def test_mismatch_makes_the_true_plant_differ():
+    env = UnicycleTrackingEnv(scenario={"mismatch": {"L": 0.1}})
+    assert env.L == 0.306 and env.true_plant.L == pytest.approx(0.306 * 1.1)
+    _, info = env.reset(seed=0)
+    q = q_nom = torch.as_tensor(info["pose"])
+    true, nominal = Unicycle(L=0.306 * 1.1), Unicycle(L=0.306)
+    for _ in range(30):
+        _, _, _, _, info = env.step(np.array([0.6, 0.2], dtype=np.float32))  # turning: L matters
+        u = torch.as_tensor(info["applied"])
+        q, q_nom = true.step(q, u), nominal.step(q_nom, u)
+        np.testing.assert_allclose(info["pose"], q.numpy(), atol=1e-12)
+    assert np.abs(info["pose"] - q_nom.numpy()).max() > 1e-2
+
+
+def test_wheel_mismatch_and_disturbance_reach_the_applied_speeds():
+    env = UnicycleTrackingEnv(scenario={"mismatch": {"right_wheel": 0.1, "left_wheel": -0.2},
+                                        "disturbance": {"kind": "constant", "value": [0.1, -0.1]}})
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.5, 0.5], dtype=np.float32))
+    np.testing.assert_allclose(info["applied"], [(0.5 + 0.1) * 1.1, (0.5 - 0.1) * 0.8], atol=1e-12)
+
+
+def test_periods_from_the_scenario():
+    assert UnicycleTrackingEnv(scenario={"periods": 0.5}).n_steps == 50
+    assert UnicycleTrackingEnv(scenario={"noise_std": [0.0, 0.0, 0.0]}, periods=2).n_steps == 200
+    assert UnicycleTrackingEnv(scenario=Scenario(periods=1.5)).n_steps == 150
+    assert UnicycleTrackingEnv(scenario={"periods": 2}, periods=2.0).n_steps == 200
+    with pytest.raises(ValueError, match="periods"):
+        UnicycleTrackingEnv(scenario={"periods": 2}, periods=1)
+
+
+def test_scenario_config_mapping_is_accepted():
+    """conf/scenario/*.yaml as Hydra loads them (with _target_) build the env."""
+    omegaconf = pytest.importorskip("omegaconf")
+    OC = omegaconf.OmegaConf
+    base = OC.load(REPO / "conf" / "scenario" / "default.yaml")
+    for path in sorted((REPO / "conf" / "scenario").glob("*.yaml")):
+        own = OC.load(path)
+        own.pop("defaults", None)  # what Hydra's defaults list does: default.yaml, then this file
+        cfg = OC.merge(base, own)
+        env = UnicycleTrackingEnv(scenario=cfg)
+        assert isinstance(env.scenario, Scenario), path.name
+        env.reset(seed=0)
+        obs, r, *_ = env.step(np.array([0.3, 0.3], dtype=np.float32))
+        assert np.isfinite(obs).all() and math.isfinite(r), path.name
 
 
 @pytest.mark.parametrize("kwargs, msg", [
-    ({"scenario": {"wind": 3}}, "unknown scenario keys"),
+    ({"scenario": {"wind": 3}}, "unknown scenario keys.*wind"),
     ({"scenario": {"noise_std": [0.1, 0.1]}}, "noise_std"),
     ({"scenario": {"noise_std": [0.1, -0.1, 0.0]}}, "noise_std"),
+    ({"scenario": {"noise_std": 0.1}}, "noise_std"),
     ({"scenario": {"v_max": 0}}, "v_max"),
+    ({"scenario": {"q0_offset": [0.0, 0.0]}}, "q0_offset"),
+    ({"scenario": {"periods": -1}}, "periods"),
+    ({"scenario": {"seed": "x"}}, "seed"),
+    ({"scenario": {"disturbance": {"kind": "gust"}}}, "disturbance"),
+    ({"scenario": {"disturbance": {"gust": 1.0}}}, "disturbance"),
+    ({"scenario": {"disturbance": {"kind": "step", "time": "soon"}}}, "disturbance"),
+    ({"scenario": {"disturbance": "random"}}, "disturbance"),
+    ({"scenario": {"mismatch": {"L": -1.5}}}, "mismatch.L"),
+    ({"scenario": {"dynamics": {"kind": "pd", "mass": 0}}}, "dynamics.mass"),
+    ({"scenario": {"_target_": "somewhere.Else"}}, "_target_"),
     ({"scenario": "rainy"}, "mapping"),
+    ({"start_noise": [0.1, 0.1]}, "start_noise"),
+    ({"start_noise": [0.1, 0.1, -0.1]}, "start_noise"),
     ({"periods": 0}, "periods"),
     ({"trajectory": "no_such_curve"}, "unknown trajectory"),
     ({"render_mode": "human"}, "render_mode"),
@@ -183,10 +313,10 @@ def test_kanayama_drives_it():
     if Kanayama is not None:
         ctrl = Kanayama(L=base.L, v_max=base.v_max)
 
-        def act(obs, info):
+        def act(obs, info):  # a fair controller sees the measured pose only
             if info["k"] == 0:
-                ctrl.reset(base.pose, base.reference)
-            return ctrl.act(base.k, base.pose, base.reference).numpy().astype(np.float32)
+                ctrl.reset(base.measured_pose, base.reference)
+            return ctrl.act(base.k, base.measured_pose, base.reference).numpy().astype(np.float32)
     else:
         act = _kanayama_inline(base.L, base.Ts)
     zero, _ = episode(env, zero_action, seed=3)
@@ -218,7 +348,7 @@ def test_vector_env_matches_single_envs():
 
 
 def test_vector_env_autoresets_next_step():
-    venv = UnicycleTrackingVecEnv(num_envs=2, periods=0.2, scenario={"noise_std": [0.05, 0.05, 0.05]})
+    venv = UnicycleTrackingVecEnv(num_envs=2, periods=0.2, start_noise=[0.05, 0.05, 0.05])
     from gymnasium.vector import AutoresetMode
 
     assert venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
@@ -231,13 +361,14 @@ def test_vector_env_autoresets_next_step():
     assert trunc.all() and (info["k"] == venv.n_steps).all()
     obs, r, term, trunc, info = venv.step(a)  # the reset step: action ignored, reward 0
     assert (info["k"] == 0).all() and (r == 0).all() and not trunc.any() and not term.any()
+    assert np.isnan(info["command"]).all() and np.isnan(info["applied"]).all()
     assert not np.allclose(info["pose"][0], info["pose"][1])  # each robot draws its own noise
 
 
 def test_policy_step_batch_drives_vector_env(policy_run):
     pol = load_policy(policy_run)
     venv = UnicycleTrackingVecEnv(num_envs=4, trajectory=pol.trajectory, Ts=pol.Ts, L=pol.L,
-                                  scenario={"noise_std": [0.03, 0.03, 0.05]})
+                                  start_noise=[0.03, 0.03, 0.05])
     obs, info = venv.reset(seed=0)
     pol.reset(venv.pose)
     total = np.zeros(4)
@@ -246,7 +377,7 @@ def test_policy_step_batch_drives_vector_env(policy_run):
         obs, r, term, trunc, info = venv.step(u)
         total += r
     assert trunc.all()
-    zero = UnicycleTrackingVecEnv(num_envs=4, trajectory=pol.trajectory, scenario={"noise_std": [0.03, 0.03, 0.05]})
+    zero = UnicycleTrackingVecEnv(num_envs=4, trajectory=pol.trajectory, start_noise=[0.03, 0.03, 0.05])
     zero.reset(seed=0)
     ztotal = sum(zero.step(np.zeros((4, 2)))[1] for _ in range(zero.n_steps))
     assert (total > 0.1 * ztotal).all(), (total, ztotal)
@@ -264,3 +395,46 @@ def test_every_registered_trajectory_runs():
         for _ in range(5):
             obs, r, term, trunc, info = env.step(np.array([0.2, 0.3], dtype=np.float32))
             assert np.isfinite(obs).all() and math.isfinite(r), name
+
+
+@pytest.mark.parametrize("scenario", [None, FULL, {"periods": 0.3, "mismatch": {"L": 0.1, "left_wheel": 0.1},
+                                                    "disturbance": {"kind": "step", "value": [0.1, -0.1],
+                                                                    "time": 1.0}}])
+def test_vector_env_equals_single_envs_for_the_same_seeds(scenario):
+    """Robot i of reset(seed=s) is the single env of reset(seed=s + i): start, measurement
+    and disturbance noise, dynamics state, and across the next-step autoreset."""
+    n, s = 3, 11
+    kw = dict(scenario=scenario, start_noise=[0.05, 0.05, 0.1], periods=None if scenario else 0.3)
+    venv = UnicycleTrackingVecEnv(num_envs=n, **kw)
+    singles = [UnicycleTrackingEnv(**kw) for _ in range(n)]
+    obs, info = venv.reset(seed=s)
+    outs = [e.reset(seed=s + i) for i, e in enumerate(singles)]
+    np.testing.assert_array_equal(obs, np.stack([o[0] for o in outs]))
+    for key in ("pose", "measured_pose", "reference_pose"):
+        np.testing.assert_array_equal(info[key], np.stack([o[1][key] for o in outs]))
+    assert len({tuple(p) for p in info["pose"]}) == n  # each robot its own start noise
+    rng = np.random.default_rng(1)
+    done = np.zeros(n, dtype=bool)
+    for _ in range(venv.n_steps + 5):  # through one autoreset
+        a = rng.uniform(-1, 1.5, (n, 2)).astype(np.float32)
+        obs, r, term, trunc, info = venv.step(a)
+        for i, e in enumerate(singles):
+            if done[i]:
+                o, si = e.reset()  # the vector env's autoreset: no new seed
+                assert r[i] == 0 and info["k"][i] == 0
+            else:
+                o, ri, _, _, si = e.step(a[i])
+                assert r[i] == ri
+                np.testing.assert_array_equal(info["command"][i], si["command"])
+                np.testing.assert_array_equal(info["applied"][i], si["applied"])
+            np.testing.assert_array_equal(obs[i], o)
+            np.testing.assert_array_equal(info["pose"][i], si["pose"])
+            np.testing.assert_array_equal(info["measured_pose"][i], si["measured_pose"])
+        done = trunc | term
+        assert r.shape == (n,) and term.dtype == bool and trunc.dtype == bool
+    # a list of seeds seeds the robots one by one
+    o_list, _ = venv.reset(seed=[s + 2, s, s + 1])
+    np.testing.assert_array_equal(o_list[0], singles[0].reset(seed=s + 2)[0])
+    np.testing.assert_array_equal(o_list[1], singles[0].reset(seed=s)[0])
+    with pytest.raises(ValueError, match="seeds"):
+        venv.reset(seed=[1, 2])

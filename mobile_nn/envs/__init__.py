@@ -6,7 +6,11 @@ Importing this package registers ``mobile_nn/UnicycleTracking-v0``::
     import mobile_nn.envs  # noqa: F401  (registers the id)
 
     env = gymnasium.make("mobile_nn/UnicycleTracking-v0", trajectory="lemniscate",
-                         scenario={"noise_std": [0.05, 0.05, 0.1]})
+                         scenario={"noise_std": [0.05, 0.05, 0.1], "v_max": 1.5})
+
+``scenario`` is None, a :class:`mobile_nn.scenarios.Scenario` or a mapping of its fields
+(conf/scenario/*.yaml without ``_target_``): the project's evaluation conditions, with
+``noise_std`` the pose-MEASUREMENT noise. Start-pose noise is the ``start_noise`` argument.
 
 ``gymnasium.make_vec("mobile_nn/UnicycleTracking-v0", num_envs=N)`` builds the batched
 :class:`UnicycleTrackingVecEnv` (torch-batched robots, one process).

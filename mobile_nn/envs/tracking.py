@@ -1,26 +1,33 @@
 """Trajectory tracking with a differential-drive robot as a Gymnasium environment.
 
-At sample k the agent sees
+The env runs the project's evaluation conditions, a :class:`~mobile_nn.scenarios.Scenario`,
+in the order of :func:`mobile_nn.evaluation.run_episode`. At sample k:
 
-    obs = [ex, ey, etheta, v_r, omega_r]   (float32)
+  measured pose   q_meas(k) = Actuation.measure(q(k))        (scenario.noise_std)
+  observation     obs = [ex, ey, etheta, v_r, omega_r]       from q_meas(k)  (float32)
+  command         u_cmd = action clipped to the action space [-v_max, v_max]^2
+  applied speeds  u = Actuation.apply(k, u_cmd)              (saturation scenario.v_max,
+                  disturbance, wheel-scale mismatch, optional velocity-loop dynamics)
+  true plant      q(k+1) = forward-Euler step of eq. 4 with L * (1 + scenario.mismatch.L)
+  reward          r = -(dx^2 + dy^2 + wrap(dtheta)^2),  (dx, dy, dtheta) = q_r(k+1) - q(k+1)
 
-where (ex, ey, etheta) = :func:`~mobile_nn.robot.robot_frame_error` (q_r(k+1), q(k)) is the
-error from the robot's pose q(k) to the *next* reference pose, rotated into the robot's
-frame (etheta wrapped to [-pi, pi]), and (v_r, omega_r) are the reference's linear and
-angular speeds over the chord q_r(k) -> q_r(k+1). The action is the wheel speeds
-(VR, VL) in m/s, a Box [-v_max, v_max]^2 (actions outside are clipped). The robot moves one
-forward-Euler sample (:class:`~mobile_nn.robot.Unicycle`) and the reward is
+where (ex, ey, etheta) = :func:`~mobile_nn.robot.robot_frame_error` (q_r(k+1), q_meas(k))
+is the error from the measured pose to the *next* reference pose in the (measured) robot
+frame, etheta wrapped to [-pi, pi], and (v_r, omega_r) are the reference's speeds over the
+chord q_r(k) -> q_r(k+1). The reward uses the TRUE pose.
 
-    r = -(dx^2 + dy^2 + wrap(dtheta)^2)     with (dx, dy, dtheta) = q_r(k+1) - q(k+1).
-
-An episode lasts ``periods`` periods of the trajectory and ends by truncation; it never
-terminates. The start pose is the trajectory's ``start_pose()`` plus Gaussian noise of
-``scenario["noise_std"]`` drawn from the env's seeded generator.
+An episode lasts ``scenario.periods`` periods of the trajectory (``periods`` when there
+is no scenario) and ends by truncation; it never terminates. The start pose is the
+trajectory's ``start_pose()`` + ``scenario.q0_offset`` + Gaussian noise of ``start_noise``
+[sx, sy, stheta] drawn from the env's seeded generator. The measurement noise and the
+random disturbance are seeded from the same generator on every reset (``scenario.seed`` is
+not used: ``reset(seed=...)`` decides), so equal reset seeds give equal episodes.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Any
+from collections.abc import Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -32,14 +39,18 @@ from gymnasium.vector.utils import batch_space
 
 from ..policy import build_trajectory
 from ..robot import Unicycle, robot_frame_error, wrap_angle
+from ..scenarios import Dynamics, Disturbance, Mismatch, Scenario
 
 __all__ = ["UnicycleTrackingEnv", "UnicycleTrackingVecEnv", "OBSERVATION", "SCENARIO_KEYS", "parse_scenario"]
 
 #: the observation vector, in order
 OBSERVATION = ("ex", "ey", "etheta", "v_r", "omega_r")
-#: keys a scenario mapping may hold
-SCENARIO_KEYS = ("noise_std", "v_max")
+#: keys a scenario mapping may hold: the fields of mobile_nn.scenarios.Scenario
+#: (= conf/scenario/default.yaml without ``_target_``)
+SCENARIO_KEYS = tuple(f.name for f in dataclasses.fields(Scenario))
+SCENARIO_TARGET = "mobile_nn.scenarios.Scenario"
 DEFAULT_V_MAX = 2.0
+_SEED_HIGH = 2 ** 62
 
 
 def _positive(name, v) -> float:
@@ -48,60 +59,132 @@ def _positive(name, v) -> float:
     return float(v)
 
 
-def parse_scenario(scenario: dict | None) -> dict[str, Any]:
-    """Check a scenario mapping: ``noise_std`` [sx, sy, stheta] (start-pose noise, m, m,
-    rad) and/or ``v_max`` (wheel-speed bound, m/s); None is the nominal scenario."""
-    if scenario is None:
-        return {}
-    if not isinstance(scenario, dict):
-        raise ValueError(f"scenario must be None or a mapping, got {type(scenario).__name__}")
-    unknown = sorted(set(scenario) - set(SCENARIO_KEYS))
+def _plain(v):
+    """Mappings (e.g. an OmegaConf DictConfig) -> dicts, sequences -> lists, recursively."""
+    if isinstance(v, Mapping):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)) or (hasattr(v, "__iter__") and hasattr(v, "__len__")
+                                        and not isinstance(v, (str, bytes, dict))):
+        return [_plain(x) for x in v]
+    return v
+
+
+def parse_scenario(scenario) -> Scenario | None:
+    """None, a :class:`~mobile_nn.scenarios.Scenario`, or a mapping of its fields
+    (``periods, q0_offset, noise_std, v_max, disturbance, mismatch, dynamics, seed, name``;
+    nested mappings for the last three). Unknown keys and bad values raise ``ValueError``
+    naming the key. A ``_target_`` key is accepted only if it names the Scenario class."""
+    if scenario is None or isinstance(scenario, Scenario):
+        return scenario
+    if not isinstance(scenario, Mapping):
+        raise ValueError(f"scenario must be None, a Scenario or a mapping, got {type(scenario).__name__}")
+    d = _plain(scenario)
+    target = d.pop("_target_", SCENARIO_TARGET)
+    if target != SCENARIO_TARGET:
+        raise ValueError(f"scenario._target_ must be {SCENARIO_TARGET!r}, got {target!r}")
+    unknown = sorted(map(str, set(d) - set(SCENARIO_KEYS)))
     if unknown:
         raise ValueError(f"unknown scenario keys {unknown}; supported: {', '.join(SCENARIO_KEYS)}")
-    out = {}
-    if "noise_std" in scenario:
-        std = scenario["noise_std"]
-        try:
-            vals = [float(v) for v in std]
-        except (TypeError, ValueError):
-            vals = []
-        if len(vals) != 3 or not all(math.isfinite(v) and v >= 0 for v in vals):
-            raise ValueError(f"scenario.noise_std must be three non-negative numbers [sx, sy, stheta], got {std!r}")
-        out["noise_std"] = vals
-    if "v_max" in scenario:
-        out["v_max"] = _positive("scenario.v_max", scenario["v_max"])
-    return out
+    seed = d.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"scenario.seed must be an integer, got {seed!r}")
+    for key, cls in (("disturbance", Disturbance), ("mismatch", Mismatch), ("dynamics", Dynamics)):
+        if key in d and not isinstance(d[key], (dict, cls)):
+            raise ValueError(f"scenario.{key} must be a mapping, got {d[key]!r}")
+    try:
+        return Scenario(**d)
+    except TypeError:  # a value of the wrong type that Scenario did not catch: find its key
+        for key in d:
+            try:
+                Scenario(**{key: d[key]})
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"scenario.{key}: bad value {d[key]!r} ({e})") from None
+        raise
+
+
+def _start_noise(v) -> np.ndarray:
+    if v is None:
+        return np.zeros(3)
+    try:
+        vals = [float(a) for a in v]
+    except (TypeError, ValueError):
+        vals = []
+    if len(vals) != 3 or not all(math.isfinite(a) and a >= 0 for a in vals):
+        raise ValueError(f"start_noise must be three non-negative numbers [sx, sy, stheta], got {v!r}")
+    return np.asarray(vals, dtype=np.float64)
 
 
 class _Tracking:
-    """What both envs share: the reference, the plant, observation and reward (torch, batched)."""
+    """What both envs share: the reference, the plants, observation and reward (torch, batched).
 
-    def __init__(self, trajectory, scenario, Ts, L, periods, v_max, dtype=torch.float64):
+    Each robot has its own :class:`~mobile_nn.scenarios.Actuation` (rebuilt on its reset
+    with a seed from its own generator), so a robot of the vector env is the same episode
+    as a single env reset with the same seed, and one robot can reset without the others.
+    """
+
+    def __init__(self, trajectory, scenario, Ts, L, periods, v_max, start_noise, dtype=torch.float64):
+        raw_has_periods = isinstance(scenario, Scenario) or (isinstance(scenario, Mapping) and "periods" in scenario)
         self.scenario = parse_scenario(scenario)
+        if periods is not None:
+            periods = _positive("periods", periods)
+        if self.scenario is None:
+            self.scenario = Scenario(periods=1.0 if periods is None else periods)
+        elif not raw_has_periods:  # a mapping without `periods`: the argument (or 1) sets it
+            self.scenario = dataclasses.replace(self.scenario, periods=1.0 if periods is None else periods)
+        elif periods is not None and periods != float(self.scenario.periods):
+            raise ValueError(f"periods={periods!r} conflicts with scenario.periods={self.scenario.periods!r}; "
+                             "give the episode length in one place")
         self.trajectory = build_trajectory("lemniscate" if trajectory is None else trajectory)
-        self.robot = Unicycle(L=float(L), Ts=float(Ts))
-        self.v_max = self.scenario.get("v_max", _positive("v_max", v_max))
-        periods = _positive("periods", periods)
-        self.n_steps = max(1, int(round(periods * self.trajectory.period / self.robot.Ts)))
+        self.robot = Unicycle(L=float(L), Ts=float(Ts))  # nominal: what a controller is told
+        self.true_plant = self.scenario.true_plant(self.robot)
+        self.v_max = _positive("v_max", v_max)
+        self.start_noise = _start_noise(start_noise)
+        self.n_steps = max(1, int(round(float(self.scenario.periods) * self.trajectory.period / self.robot.Ts)))
         self.ref = self.trajectory.reference(self.n_steps, self.robot.Ts, dtype=dtype)
-        self.q0 = torch.tensor(self.trajectory.start_pose(), dtype=dtype)
-        self.noise_std = np.asarray(self.scenario.get("noise_std", [0.0, 0.0, 0.0]), dtype=np.float64)
+        self.q0 = (torch.tensor(self.trajectory.start_pose(), dtype=dtype)
+                   + torch.tensor(list(self.scenario.q0_offset), dtype=dtype))
         self.dtype = dtype
+        sc = self.scenario
+        # no measurement noise, no random disturbance, no velocity-loop state: one shared
+        # Actuation serves every robot (rows are independent), the fast path for batches
+        self.stateless = (not any(float(s) > 0 for s in sc.noise_std) and sc.disturbance.kind != "random"
+                          and sc.dynamics.kind == "none")
+        self.shared = sc.actuation(self.robot, (), dtype) if self.stateless else None
         inf = np.inf
         self.observation_space = spaces.Box(low=np.array([-inf, -inf, -np.pi, -inf, -inf], dtype=np.float32),
                                             high=np.array([inf, inf, np.pi, inf, inf], dtype=np.float32),
                                             dtype=np.float32)
         self.action_space = spaces.Box(low=-self.v_max, high=self.v_max, shape=(2,), dtype=np.float32)
 
-    def start(self, rng: np.random.Generator, n: int) -> torch.Tensor:
-        noise = rng.normal(size=(n, 3)) * self.noise_std
-        return self.q0 + torch.as_tensor(noise, dtype=self.dtype)
+    def start(self, rng: np.random.Generator):
+        """One robot's start: (true pose (3,), its Actuation, measured pose (3,))."""
+        noise = rng.normal(size=3) * self.start_noise
+        seed = int(rng.integers(0, _SEED_HIGH))  # drawn on the fast path too: same streams
+        act = (self.shared if self.stateless
+               else dataclasses.replace(self.scenario, seed=seed).actuation(self.robot, (1,), self.dtype))
+        q = self.q0 + torch.as_tensor(noise, dtype=self.dtype)
+        return q, act, act.measure(q[None])[0]
 
-    def observation(self, q: torch.Tensor, k: torch.Tensor) -> np.ndarray:
+    def advance(self, acts, q: torch.Tensor, k: torch.Tensor, u_cmd: torch.Tensor):
+        """Apply the (clipped) commands through each robot's Actuation and step the true
+        plant: returns (applied u (N, 2), q(k+1) (N, 3), measured q(k+1) (N, 3))."""
+        if self.stateless:
+            u = u_cmd.clone()
+            for kv in torch.unique(k).tolist():  # a step disturbance depends on k
+                rows = k == kv
+                u[rows] = self.shared.apply(int(kv), u_cmd[rows])
+            q_next = self.true_plant.step(q, u)
+            return u, q_next, self.shared.measure(q_next)
+        u = torch.cat([a.apply(int(k[i]), u_cmd[i:i + 1]) for i, a in enumerate(acts)])
+        q_next = self.true_plant.step(q, u)
+        q_meas = torch.cat([a.measure(q_next[i:i + 1]) for i, a in enumerate(acts)])
+        return u, q_next, q_meas
+
+    def observation(self, q_meas: torch.Tensor, k: torch.Tensor) -> np.ndarray:
         ref = self.ref
-        e = robot_frame_error(ref.q_ext[k + 1], q)
+        e = robot_frame_error(ref.q_ext[k + 1], q_meas)
         obs = torch.cat((e, ref.v[k, None], ref.omega[k, None]), dim=-1)
-        return obs.numpy().astype(np.float32)
+        return obs.detach().numpy().astype(np.float32)
 
     def action(self, a, n: int) -> torch.Tensor:
         u = torch.as_tensor(np.asarray(a, dtype=np.float64) if not isinstance(a, torch.Tensor) else a,
@@ -118,41 +201,55 @@ class _Tracking:
         sq = d[..., 0] ** 2 + d[..., 1] ** 2 + wrap_angle(d[..., 2]) ** 2
         return (-sq).numpy()
 
-    def info(self, q: torch.Tensor, k: torch.Tensor) -> dict[str, np.ndarray]:
-        return {"k": k.numpy().copy(), "t": k.numpy() * self.robot.Ts, "pose": q.numpy().copy(),
-                "reference_pose": self.ref.q_ext[k].numpy().copy()}
+    def info(self, q, q_meas, k, u_cmd=None, u=None) -> dict[str, np.ndarray]:
+        out = {"k": k.numpy().copy(), "t": k.numpy() * self.robot.Ts, "pose": q.numpy().copy(),
+               "measured_pose": q_meas.numpy().copy(), "reference_pose": self.ref.q_ext[k].numpy().copy()}
+        if u_cmd is not None:
+            out["command"] = u_cmd.numpy().copy()
+            out["applied"] = u.numpy().copy()
+        return out
 
 
 class UnicycleTrackingEnv(gym.Env):
-    """One robot tracking a reference trajectory (see the module docstring).
+    """One robot tracking a reference trajectory under a scenario (see the module docstring).
 
     Args:
         trajectory: a registry name (default ``lemniscate``), a config mapping
             (``{"_target_": ..., **params}`` or ``{"name": ..., **params}``) or a
             :class:`~mobile_nn.trajectories.Trajectory`.
-        scenario: None or a mapping with ``noise_std`` [sx, sy, stheta] (start-pose noise)
-            and/or ``v_max`` (overrides the argument).
-        Ts, L: sample time (s) and wheel base (m) of the simulated robot.
-        periods: episode length in periods of the trajectory (truncation).
-        v_max: wheel-speed bound of the action space (m/s).
+        scenario: None (nominal), a :class:`~mobile_nn.scenarios.Scenario`, or a mapping of
+            its fields (conf/scenario/*.yaml without ``_target_``). ``noise_std`` is the
+            pose-MEASUREMENT noise, ``v_max`` the wheel-speed saturation of the driver.
+        Ts, L: sample time (s) and nominal wheel base (m); the true plant has
+            ``L * (1 + scenario.mismatch.L)``.
+        periods: episode length in periods of the trajectory, used when there is no
+            scenario or the scenario mapping has no ``periods``; contradicting an explicit
+            ``scenario.periods`` raises ``ValueError``. Default: 1.
+        v_max: bound of the action space (m/s); commands are clipped to it.
+        start_noise: optional [sx, sy, stheta], Gaussian start-pose noise drawn on reset.
 
-    Attributes (for classical controllers that want the state rather than the
-    observation): ``pose`` (3,) tensor, ``k`` sample, ``reference`` the sampled
-    :class:`~mobile_nn.trajectories.Reference`. ``info`` holds ``k``, ``t`` (s), ``pose``
-    and ``reference_pose`` q_r(k).
+    Attributes: ``pose`` (3,) the TRUE pose (for analysis, or a controller that may cheat),
+    ``measured_pose`` (3,) what the controller should see, ``k`` sample, ``reference`` the
+    sampled :class:`~mobile_nn.trajectories.Reference`, ``scenario``, ``true_plant``.
+    ``info`` holds ``k``, ``t`` (s), ``pose`` (true), ``measured_pose``, ``reference_pose``
+    q_r(k) and, after a step, ``command`` (the clipped action) and ``applied`` (the wheel
+    speeds the true plant integrated).
     """
 
     metadata = {"render_modes": [], "render_fps": 10}
 
-    def __init__(self, trajectory=None, scenario: dict | None = None, Ts: float = 0.1, L: float = 0.306,
-                 periods: float = 1.0, v_max: float = DEFAULT_V_MAX, render_mode: str | None = None):
+    def __init__(self, trajectory=None, scenario=None, Ts: float = 0.1, L: float = 0.306,
+                 periods: float | None = None, v_max: float = DEFAULT_V_MAX, start_noise=None,
+                 render_mode: str | None = None):
         if render_mode is not None:
             raise ValueError(f"render_mode {render_mode!r} is not supported (no rendering)")
-        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max)
+        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max, start_noise)
         self.observation_space = self._core.observation_space
         self.action_space = self._core.action_space
         self.render_mode = None
         self._q: torch.Tensor | None = None
+        self._q_meas: torch.Tensor | None = None
+        self._acts: list = []
         self._k = torch.zeros(1, dtype=torch.long)
 
     # ------------------------------------------------------------------ state
@@ -161,6 +258,12 @@ class UnicycleTrackingEnv(gym.Env):
         if self._q is None:
             raise RuntimeError("call reset() first")
         return self._q[0]
+
+    @property
+    def measured_pose(self) -> torch.Tensor:
+        if self._q_meas is None:
+            raise RuntimeError("call reset() first")
+        return self._q_meas[0]
 
     @property
     def k(self) -> int:
@@ -175,6 +278,14 @@ class UnicycleTrackingEnv(gym.Env):
         return self._core.trajectory
 
     @property
+    def scenario(self) -> Scenario:
+        return self._core.scenario
+
+    @property
+    def true_plant(self) -> Unicycle:
+        return self._core.true_plant
+
+    @property
     def n_steps(self) -> int:
         return self._core.n_steps
 
@@ -190,53 +301,62 @@ class UnicycleTrackingEnv(gym.Env):
     def v_max(self) -> float:
         return self._core.v_max
 
-    def _info(self) -> dict:
-        i = self._core.info(self._q, self._k)
-        return {"k": int(i["k"][0]), "t": float(i["t"][0]), "pose": i["pose"][0],
-                "reference_pose": i["reference_pose"][0]}
+    def _info(self, u_cmd=None, u=None) -> dict:
+        i = self._core.info(self._q, self._q_meas, self._k, u_cmd, u)
+        out = {"k": int(i["k"][0]), "t": float(i["t"][0])}
+        out.update({key: v[0] for key, v in i.items() if key not in out})
+        return out
 
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self._q = self._core.start(self.np_random, 1)
+        q, act, qm = self._core.start(self.np_random)
+        self._q, self._q_meas, self._acts = q[None], qm[None], [act]
         self._k = torch.zeros(1, dtype=torch.long)
-        return self._core.observation(self._q, self._k)[0], self._info()
+        return self._core.observation(self._q_meas, self._k)[0], self._info()
 
     def step(self, action):
         if self._q is None:
             raise RuntimeError("call reset() before step()")
         if self.k >= self._core.n_steps:
             raise RuntimeError("the episode is over (truncated); call reset()")
-        u = self._core.action(action, 1)
-        self._q = self._core.robot.step(self._q, u)
+        u_cmd = self._core.action(action, 1)
+        u, self._q, self._q_meas = self._core.advance(self._acts, self._q, self._k, u_cmd)
         self._k = self._k + 1
         reward = float(self._core.reward(self._q, self._k)[0])
         truncated = self.k >= self._core.n_steps
-        return self._core.observation(self._q, self._k)[0], reward, False, truncated, self._info()
+        return (self._core.observation(self._q_meas, self._k)[0], reward, False, truncated,
+                self._info(u_cmd, u))
 
 
 class UnicycleTrackingVecEnv(VectorEnv):
-    """``num_envs`` robots on the same reference, stepped together as one torch batch.
+    """``num_envs`` robots on the same reference and scenario, stepped together.
 
     Same arguments, observation, action and reward as :class:`UnicycleTrackingEnv`, with a
     leading batch axis: observations (N, 5) float32, actions (N, 2) (ndarray or tensor),
-    rewards (N,), terminations/truncations (N,) bool. Each robot draws its own start noise.
+    rewards (N,), terminations/truncations (N,) bool. The plant steps as one torch batch;
+    each robot has its own generator and :class:`~mobile_nn.scenarios.Actuation` (start
+    noise, measurement noise, random disturbance, velocity-loop state), so
+    ``reset(seed=s)`` makes robot i the episode of a single env ``reset(seed=s + i)``
+    (Gymnasium's convention; a list of N seeds seeds the robots one by one).
     Autoreset is ``next-step`` (Gymnasium's default): the step after a robot's episode
-    ended resets that robot, ignores its action and returns reward 0. ``pose`` (N, 3) and
-    ``k`` (N,) expose the state as tensors; infos hold arrays ``k``, ``t``, ``pose``,
-    ``reference_pose``.
+    ended resets that robot (from its own generator, like ``reset()`` without a seed),
+    ignores its action and returns reward 0; its ``command``/``applied`` rows are NaN.
+    ``pose`` (N, 3, true), ``measured_pose`` (N, 3) and ``k`` (N,) expose the state as
+    tensors; infos hold arrays ``k``, ``t``, ``pose``, ``measured_pose``,
+    ``reference_pose`` and, after a step, ``command`` and ``applied``.
     """
 
     metadata = {"render_modes": [], "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, trajectory=None, scenario: dict | None = None, Ts: float = 0.1,
-                 L: float = 0.306, periods: float = 1.0, v_max: float = DEFAULT_V_MAX,
-                 render_mode: str | None = None):
+    def __init__(self, num_envs: int = 1, trajectory=None, scenario=None, Ts: float = 0.1,
+                 L: float = 0.306, periods: float | None = None, v_max: float = DEFAULT_V_MAX,
+                 start_noise=None, render_mode: str | None = None):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if render_mode is not None:
             raise ValueError(f"render_mode {render_mode!r} is not supported (no rendering)")
-        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max)
+        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max, start_noise)
         self.num_envs = num_envs
         self.single_observation_space = self._core.observation_space
         self.single_action_space = self._core.action_space
@@ -244,6 +364,9 @@ class UnicycleTrackingVecEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = None
         self._q: torch.Tensor | None = None
+        self._q_meas: torch.Tensor | None = None
+        self._acts: list = []
+        self._rngs: list[np.random.Generator] | None = None
         self._k = torch.zeros(num_envs, dtype=torch.long)
         self._autoreset = np.zeros(num_envs, dtype=bool)
 
@@ -252,6 +375,12 @@ class UnicycleTrackingVecEnv(VectorEnv):
         if self._q is None:
             raise RuntimeError("call reset() first")
         return self._q
+
+    @property
+    def measured_pose(self) -> torch.Tensor:
+        if self._q_meas is None:
+            raise RuntimeError("call reset() first")
+        return self._q_meas
 
     @property
     def k(self) -> torch.Tensor:
@@ -266,6 +395,14 @@ class UnicycleTrackingVecEnv(VectorEnv):
         return self._core.trajectory
 
     @property
+    def scenario(self) -> Scenario:
+        return self._core.scenario
+
+    @property
+    def true_plant(self) -> Unicycle:
+        return self._core.true_plant
+
+    @property
     def n_steps(self) -> int:
         return self._core.n_steps
 
@@ -281,33 +418,58 @@ class UnicycleTrackingVecEnv(VectorEnv):
     def v_max(self) -> float:
         return self._core.v_max
 
-    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+    def _seed(self, seed) -> None:
+        n = self.num_envs
         if isinstance(seed, (list, tuple)):
-            seed = int(np.random.SeedSequence([int(s) for s in seed]).generate_state(1)[0])
-        if seed is not None:
-            self._np_random, self._np_random_seed = seeding.np_random(seed)
-        self._q = self._core.start(self.np_random, self.num_envs)
+            if len(seed) != n:
+                raise ValueError(f"reset(seed=...) needs {n} seeds (one per robot), got {len(seed)}")
+            seeds = [None if s is None else int(s) for s in seed]
+        elif seed is not None:
+            seeds = [int(seed) + i for i in range(n)]
+        elif self._rngs is None:
+            seeds = [None] * n
+        else:
+            return
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        self._np_random = self._rngs[0]
+        self._np_random_seed = seeds[0] if seeds[0] is not None else -1
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        self._seed(seed)
+        starts = [self._core.start(rng) for rng in self._rngs]
+        self._q = torch.stack([s[0] for s in starts])
+        self._acts = [s[1] for s in starts]
+        self._q_meas = torch.stack([s[2] for s in starts])
         self._k = torch.zeros(self.num_envs, dtype=torch.long)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        return self._core.observation(self._q, self._k), self._core.info(self._q, self._k)
+        return self._core.observation(self._q_meas, self._k), self._core.info(self._q, self._q_meas, self._k)
 
     def step(self, actions):
         if self._q is None:
             raise RuntimeError("call reset() before step()")
         core, n = self._core, self.num_envs
-        u = core.action(actions, n)
-        q = core.robot.step(self._q, u)
-        k = self._k + 1
+        u_cmd = core.action(actions, n)
+        k = self._k
+        again = self._autoreset
+        live = [i for i in range(n) if not again[i]]
+        u = torch.full((n, 2), math.nan, dtype=core.dtype)
+        q, q_meas = self._q.clone(), self._q_meas.clone()
+        if live:
+            li = torch.as_tensor(live)
+            u_l, q_l, qm_l = core.advance([self._acts[i] for i in live], self._q[li], k[li], u_cmd[li])
+            u[li], q[li], q_meas[li] = u_l, q_l, qm_l
+        k = k + 1
+        for i in np.flatnonzero(again):
+            q[i], self._acts[i], q_meas[i] = core.start(self._rngs[i])
+            k[i] = 0
+        u_cmd = u_cmd.clone()
+        u_cmd[torch.as_tensor(again)] = math.nan
         rewards = core.reward(q, torch.clamp(k, max=core.ref.q_ext.shape[0] - 1)).astype(np.float64)
         truncated = (k >= core.n_steps).numpy()
-        again = self._autoreset
-        if again.any():
-            idx = torch.as_tensor(np.flatnonzero(again))
-            q[idx] = core.start(self.np_random, len(idx))
-            k[idx] = 0
-            rewards[again] = 0.0
-            truncated[again] = False
-        self._q, self._k = q, k
+        rewards[again] = 0.0
+        truncated[again] = False
+        self._q, self._q_meas, self._k = q, q_meas, k
         terminated = np.zeros(n, dtype=bool)
         self._autoreset = truncated | terminated
-        return (core.observation(q, k), rewards, terminated, truncated.copy(), core.info(q, k))
+        return (core.observation(q_meas, k), rewards, terminated, truncated.copy(),
+                core.info(q, q_meas, k, u_cmd, u))
