@@ -9,8 +9,11 @@ defaults:
   - jacobian: predictor
   - trajectory: lemniscate
   - experiment: null
+  - hparams_search: null
+  - override hydra/callbacks: summary   # summary.md / summary.json at the end of every sweep
 
 seed: 0
+population: 1           # N > 1: train N seeds (seed, seed+1, ...) in one process (mobile_nn/population.py)
 dtype: float64          # float64 | float32
 threads: 1              # torch intra-op threads; tiny networks run fastest on one
 progress: true          # tqdm bar per training stage

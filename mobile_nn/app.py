@@ -82,40 +82,150 @@ def _require_positive(cfg: DictConfig, key: str, integer: bool = False, allow_ze
     ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
         v >= 0 if allow_zero else v > 0)
     if integer:
-        ok = ok and float(v).is_integer()
+        ok = ok and float(v).is_integer() and v < 2 ** 31
     if not ok:
         what = "a non-negative" if allow_zero else "a positive"
-        raise ConfigError(f"{key}={v!r}: must be {what} {'integer' if integer else 'finite number'}")
+        shown = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+        raise ConfigError(f"{key}={shown!r}: must be {what} {'integer' if integer else 'finite number'}")
 
 
 def validate(cfg: DictConfig) -> None:
     """Check every value the run depends on before any work starts; raise ConfigError
-    naming the full key, the value and what is allowed."""
+    naming the full key, the value and what is allowed.
+
+    Keys of the excitation and the trajectory are checked by their classes' own validators
+    when :func:`build_parts` builds them (also before any work starts)."""
+    from .control import FRAMES, JACOBIANS
+    from .models.base import ACTIVATIONS
     from .pipeline import DTYPES
 
+    absent = object()
+
+    def get(key):
+        return OmegaConf.select(cfg, key, default=absent)
+
+    def show(v):
+        return repr(OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v)
+
+    def real(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    def listlike(v):
+        return isinstance(v, (list, tuple)) or OmegaConf.is_list(v)
+
+    def one_of(key, options, optional=False):
+        v = get(key)
+        if v is absent or (optional and v is None):
+            return
+        if not (isinstance(v, str) and v in options):
+            raise ConfigError(f"{key}={show(v)}: must be one of {', '.join(options)}"
+                              + (" or null" if optional else ""))
+
+    def text(key):
+        v = get(key)
+        if v is not absent and not (isinstance(v, str) and v):
+            raise ConfigError(f"{key}={show(v)}: must be a name (a non-empty string)")
+
+    def flag(key):
+        v = get(key)
+        if v is not absent and not isinstance(v, bool):
+            raise ConfigError(f"{key}={show(v)}: must be true or false")
+
+    def positive(key, integer=False, allow_zero=False, optional=False):
+        v = get(key)
+        if v is absent or (optional and v is None):
+            return
+        _require_positive(cfg, key, integer=integer, allow_zero=allow_zero)
+
+    def unit_range(key):
+        v = get(key)
+        if v is absent:
+            return
+        if not (listlike(v) and len(v) == 2 and all(map(real, v)) and 0.0 <= v[0] <= v[1] <= 1.0):
+            raise ConfigError(f"{key}={show(v)}: must be [lo, hi] with 0 <= lo <= hi <= 1")
+
+    # every value must resolve (a bad ${...} interpolation would otherwise fail mid-run)
+    try:
+        OmegaConf.to_container(cfg, resolve=True)
+    except Exception as e:
+        first = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
+        key = getattr(e, "full_key", None)
+        raise ConfigError(f"{key + ': ' if key else ''}{first}") from None
+
+    # ---------------------------------------------------------------- run settings
+    obj = cfg.get("objective", "tracking.mse")
+    if not (isinstance(obj, str) and obj.startswith(("tracking.", "predictor.", "controller.", "timing_s."))):
+        raise ConfigError(f"objective={obj!r}: must name a metrics.json key (tracking.*, predictor.*, "
+                          f"controller.* or timing_s.*), e.g. tracking.mse")
     kind = OmegaConf.select(cfg, "controller.kind", default="neural")
     if kind != "neural":
-        raise ConfigError(f"controller={kind!r} is a classical controller and needs no training; "
-                          f"run it with scripts/evaluate.py controller={kind}")
-    if not isinstance(cfg.get("seed"), int) or isinstance(cfg.get("seed"), bool) or cfg.seed < 0:
-        raise ConfigError(f"seed={cfg.get('seed')!r}: must be a non-negative integer")
-    if cfg.get("dtype") not in DTYPES:
-        raise ConfigError(f"dtype={cfg.get('dtype')!r}: must be one of {list(DTYPES)}")
+        classical = [o for o in group_options().get("controller", []) if o != "mlp"]
+        if isinstance(kind, str) and kind in classical:
+            raise ConfigError(f"controller={kind!r} is a classical controller and needs no training; "
+                              f"run it with scripts/evaluate.py controller={kind}")
+        raise ConfigError(f"controller.kind={show(kind)}: must be 'neural' to train "
+                          f"(classical controllers {', '.join(classical)} run in scripts/evaluate.py)")
+    seed = cfg.get("seed")
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2 ** 63:
+        raise ConfigError(f"seed={show(seed)}: must be a non-negative integer")
+    if not (isinstance(cfg.get("dtype"), str) and cfg.get("dtype") in DTYPES):
+        raise ConfigError(f"dtype={show(cfg.get('dtype'))}: must be one of {list(DTYPES)}")
     _require_positive(cfg, "threads", integer=True)
+    positive("population", integer=True)
+    _require_positive(cfg, "validation_sequences", integer=True)
+    positive("checkpoint.every", integer=True, allow_zero=True)
+    flag("progress")
+    flag("figures")
+    objective = get("objective")
+    if objective is not absent and not (isinstance(objective, str) and objective.startswith(
+            ("tracking.", "predictor.", "controller.", "population."))):
+        raise ConfigError(f"objective={show(objective)}: must name a metric of metrics.json, "
+                          f"e.g. tracking.mse or predictor.parallel_mse")
+    kill = get("debug.kill_after")
+    if kill is not absent and kill is not None:
+        stage, _, epoch = str(kill).partition(":") if isinstance(kill, str) else ("", "", "")
+        if stage not in ("series_parallel", "parallel", "controller") or not epoch.isdigit():
+            raise ConfigError(f"debug.kill_after={show(kill)}: must be null or '<stage>:<epoch>' with stage "
+                              f"series_parallel, parallel or controller and epoch an integer >= 0")
+
+    # ---------------------------------------------------------------- robot
     _require_positive(cfg, "robot.L")
     _require_positive(cfg, "robot.Ts")
+
+    # ---------------------------------------------------------------- predictor
     _require_positive(cfg, "predictor.hidden", integer=True)
-    _require_positive(cfg, "controller.model.hidden", integer=True)
-    _require_positive(cfg, "controller.train_periods")
+    one_of("predictor.activation", list(ACTIVATIONS))
+    text("predictor.features")  # which names exist depends on the model (its constructor checks)
+    one_of("predictor.target", ["increment", "absolute"])
+    unit_range("predictor.alpha_range")
+    unit_range("predictor.beta_range")
+    positive("predictor.context_gain_max", optional=True)
+    positive("predictor.init_scale")
+
+    # ---------------------------------------------------------------- excitation (the rest: HybridPRBS)
     _require_positive(cfg, "excitation.n_patterns", integer=True)
     _require_positive(cfg, "excitation.n_sequences", integer=True)
-    _require_positive(cfg, "validation_sequences", integer=True)
+
+    # ---------------------------------------------------------------- controller
+    _require_positive(cfg, "controller.model.hidden", integer=True)
+    text("controller.model.inputs")
+    one_of("controller.model.activation", list(ACTIVATIONS))
+    positive("controller.model.init_scale")
+    _require_positive(cfg, "controller.train_periods")
     _require_positive(cfg, "controller.train_robots", integer=True)
-    _require_positive(cfg, "controller.horizon", integer=True)
+    positive("controller.horizon", integer=True)
+    one_of("controller.frame", list(FRAMES))
+    one_of("controller.jacobian", list(JACOBIANS))
     noise = OmegaConf.select(cfg, "controller.start_noise")
-    if not (isinstance(noise, (list, tuple)) or OmegaConf.is_list(noise)) or len(noise) != 3 or not all(
-            isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in noise):
-        raise ConfigError(f"controller.start_noise={noise!r}: must be three non-negative numbers (m, m, rad)")
+    if not (listlike(noise) and len(noise) == 3 and all(real(v) and v >= 0 for v in noise)):
+        raise ConfigError(f"controller.start_noise={show(noise)}: must be three non-negative numbers (m, m, rad)")
+    # used by scripts/evaluate.py, checked here too so a run's config.yaml is valid as a whole
+    flag("controller.adapt")
+    positive("controller.adapt_lr")
+    one_of("controller.adapt_optimizer", ["adam", "sgd"])
+    one_of("controller.adapt_error", ["measured", "model"])
+
+    # ---------------------------------------------------------------- training stages
     for stage in ("identification.series_parallel", "identification.parallel", "controller"):
         d = OmegaConf.to_container(OmegaConf.select(cfg, stage), resolve=True)
         _require_positive(cfg, f"{stage}.epochs", integer=True, allow_zero=True)

@@ -102,7 +102,7 @@ def _job_dirs(sweep_dir: Path) -> list[Path]:
                 continue
             found.add(job)
     # drop a directory nested inside another job's directory (e.g. something under tb/)
-    jobs = [j for j in found if not any(o != j and o in j.parents for o in found)]
+    jobs = [j for j in found if not any(parent in found for parent in j.parents)]
     return sorted(jobs, key=lambda j: _natural_key(j.relative_to(sweep_dir).as_posix()))
 
 

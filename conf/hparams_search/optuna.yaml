@@ -3,14 +3,22 @@
 # (default tracking.mse; a failed trial scores inf):
 #   python scripts/train.py -m hparams_search=optuna [hydra.sweeper.n_trials=50]
 # Needs `pip install 'mobile-nn[optuna]'` (hydra-optuna-sweeper 1.3.0, which pins optuna<3).
-# The study lives in memory (storage: null): it ends with the command, so a search cannot be
-# resumed; pass hydra.sweeper.storage=sqlite:///study.db with hydra.sweeper.study_name=NAME
-# to keep it (that path needs optuna's SQLAlchemy storage, untested here).
+# The study lives in memory (storage: null): it ends with the command and cannot be resumed.
+# optuna 2.10's database storage (hydra.sweeper.storage=sqlite:///...) does not work with
+# SQLAlchemy 2.x, which is what pip resolves today; the trials are in the sweep dir anyway.
 defaults:
   - override /hydra/sweeper: optuna
   - override /hydra/sweeper/sampler: tpe
 
 hydra:
+  hydra_logging:                # importing optuna 2.x imports alembic, which logs at INFO
+    loggers:
+      alembic:
+        level: WARNING
+  sweep:
+    # trial number only: the sampled floats make override_dirname ~230 characters, near
+    # the 255-byte limit of a file name; summary.json and the HParams tab list the values
+    subdir: trial_${hydra.job.num}
   callbacks:                    # summary.json / summary.md in the sweep dir
     summary:
       _target_: mobile_nn.sweep.SweepSummary
