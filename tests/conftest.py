@@ -27,6 +27,19 @@ def smoke_run(tmp_path_factory) -> Path:
     return run_dir
 
 
+#: a smoke run whose controller drives well enough for the policy / export / env tests
+POLICY_RUN_OVERRIDES = ("experiment=smoke", "figures=false", "controller.epochs=60", "controller.train_periods=1")
+
+
+@pytest.fixture(scope="session")
+def policy_run(tmp_path_factory) -> Path:
+    """One short training run shared by test_policy, test_export and test_env."""
+    run_dir = tmp_path_factory.mktemp("policy") / "run"
+    proc = run_train(run_dir, *POLICY_RUN_OVERRIDES, timeout=600)
+    assert proc.returncode == 0, f"training failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
+    return run_dir
+
+
 @pytest.fixture(scope="session")
 def smoke_metrics(smoke_run) -> dict:
     return json.loads((smoke_run / "metrics.json").read_text())

@@ -25,24 +25,6 @@ from mobile_nn.policy import load_policy  # noqa: E402
 from mobile_nn.robot import Unicycle, robot_frame_error, wrap_angle  # noqa: E402
 from mobile_nn.scenarios import Scenario  # noqa: E402
 
-POLICY_RUN_OVERRIDES = ("experiment=smoke", "figures=false", "controller.epochs=60", "controller.train_periods=1")
-
-
-def trained_run(tmp_path_factory) -> Path:
-    """Same run directory as tests/test_policy.py (trained once per session)."""
-    run_dir = tmp_path_factory.getbasetemp() / "mobile_nn_policy_run"
-    if not (run_dir / "metrics.json").is_file():
-        env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-        proc = subprocess.run([sys.executable, str(REPO / "scripts" / "train.py"), *POLICY_RUN_OVERRIDES,
-                               f"hydra.run.dir={run_dir}", "progress=false"],
-                              cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, f"training failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
-    return run_dir
-
-
-@pytest.fixture(scope="session")
-def policy_run(tmp_path_factory) -> Path:
-    return trained_run(tmp_path_factory)
 
 
 def episode(env, act, seed=0) -> tuple[float, int]:

@@ -19,27 +19,9 @@ from mobile_nn.policy import INPUT_NAMES, PREDICTOR_INPUT_NAMES, load_policy  # 
 from mobile_nn.robot import Unicycle  # noqa: E402
 
 EXPORT = REPO / "scripts" / "export.py"
-POLICY_RUN_OVERRIDES = ("experiment=smoke", "figures=false", "controller.epochs=60", "controller.train_periods=1")
 TOL = 1e-6
 # torch 2.13 marks torch.jit as deprecated in favour of torch.export; loading is what we test
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
-
-
-def trained_run(tmp_path_factory) -> Path:
-    """Same run directory as tests/test_policy.py (trained once per session)."""
-    run_dir = tmp_path_factory.getbasetemp() / "mobile_nn_policy_run"
-    if not (run_dir / "metrics.json").is_file():
-        env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-        proc = subprocess.run([sys.executable, str(REPO / "scripts" / "train.py"), *POLICY_RUN_OVERRIDES,
-                               f"hydra.run.dir={run_dir}", "progress=false"],
-                              cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, f"training failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
-    return run_dir
-
-
-@pytest.fixture(scope="session")
-def policy_run(tmp_path_factory) -> Path:
-    return trained_run(tmp_path_factory)
 
 
 def export(*args, timeout=300) -> subprocess.CompletedProcess:
