@@ -7,6 +7,7 @@ d q_m / d u of eq. 38-41. The control is then applied to the real robot.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -15,7 +16,7 @@ from tqdm.auto import tqdm
 
 from .errors import Diverged
 from .identification import StageResult, pose_sq_error
-from .models.base import Controller, Predictor
+from .models.base import Controller, Predictor, script
 from .optim import StageConfig, lr_at, make_optimizer
 from .robot import Unicycle, robot_frame_error
 from .trajectories import Reference
@@ -43,12 +44,68 @@ def _refs(ref: Reference, n: int):
     return qe[..., 1:n + 1, :], qe[..., 2:n + 2, :]
 
 
+def _fusable(controller) -> bool:
+    from .models.mlp import MLPController
+
+    return (type(controller) is MLPController and controller.inputs_kind == "error"
+            and controller.act_name == "bipolar")
+
+
+@script
+def _mlp_unicycle_loop(q0: torch.Tensor, qr1: torch.Tensor, dr: torch.Tensor, V: torch.Tensor,
+                       Vb: torch.Tensor, W: torch.Tensor, Wb: torch.Tensor, u_c: torch.Tensor,
+                       u_s: torch.Tensor, d_scale2: torch.Tensor, Ts: float, L: float):
+    """The closed loop of MLPController (error inputs, bipolar) on the Unicycle, the same
+    aten ops in the same order as the eager modules (so the same numbers, bit for bit),
+    without the Python interpreter between them."""
+    q = q0
+    u_prev = torch.zeros(q0.shape[:-1] + [2], dtype=q0.dtype)
+    qs = [q]
+    us: list[torch.Tensor] = []
+    ups: list[torch.Tensor] = []
+    Vt, Wt = V.mT, W.mT
+    for k in range(qr1.shape[-2]):
+        # MLPController.features
+        un = (u_prev - u_c) / u_s
+        th = q[..., 2:3]
+        c, s = torch.cos(th), torch.sin(th)
+        d1 = qr1[..., k, :] - q
+        d = torch.cat((d1, dr[..., k, :].expand_as(d1)), dim=-1)
+        x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
+        t1 = t[..., :1]
+        t = torch.cat((torch.atan2(torch.sin(t1), torch.cos(t1)), t[..., 1:]), dim=-1)
+        e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
+        z = torch.cat((e / d_scale2, un), dim=-1)
+        # MLPController.forward (bipolar = tanh(0.5 x))
+        hc = torch.tanh(0.5 * (z @ Vt - Vb))
+        u = u_c + u_s * (hc @ Wt - Wb)
+        # Unicycle.step
+        vr, vl = u[..., 0], u[..., 1]
+        v, w = (vr + vl) / 2.0, (vr - vl) / L
+        th0 = q[..., 2]
+        q = q + Ts * torch.stack((v * torch.cos(th0), v * torch.sin(th0), w), dim=-1)
+        ups.append(u_prev)
+        qs.append(q)
+        us.append(u)
+        u_prev = u
+    return torch.stack(qs, -2), torch.stack(us, -2), torch.stack(ups, -2)
+
+
 @torch.no_grad()
 def closed_loop(controller: Controller, plant: Unicycle, ref: Reference, q0: torch.Tensor,
                 n_steps: int | None = None) -> Rollout:
     """Drive ``plant`` from ``q0`` (..., 3) along ``ref`` with fixed controller weights."""
     n = ref.n_steps if n_steps is None else n_steps
     qr1, qr2 = _refs(ref, n)
+    if _fusable(controller) and type(plant) is Unicycle and q0.dtype == controller.V.dtype:
+        c = controller
+        q, u, up = _mlp_unicycle_loop(q0, qr1, qr2 - qr1, c.V, c.Vb, c.W, c.Wb, c.u_centre, c.u_scale,
+                                      c.d_scale2, float(plant.Ts), float(plant.L))
+        return Rollout(q, u, up)
+    return _closed_loop_eager(controller, plant, qr1, qr2, q0, n)
+
+
+def _closed_loop_eager(controller, plant, qr1, qr2, q0, n) -> Rollout:
     q = q0
     u_prev = q0.new_zeros(q0.shape[:-1] + (2,))  # the robot is at rest before k = 0
     qs, us, ups = [q], [], []
@@ -98,7 +155,8 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
 
     ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss,
     which shows the controller errors around the reference and not only along one path.
-    The monitored MSE of an epoch is the closed-loop tracking MSE of the first robot on the
+    ``cfg.stop_at_mse`` ends the stage after the first epoch whose monitored MSE is at or
+    below it. The monitored MSE of an epoch is the closed-loop tracking MSE of the first robot on the
     plant it actually drove during that epoch; ``keep_best`` keeps the best epoch's weights.
     Returns the history; ``res.model_mse`` holds eq. 32's MSE (reference vs prediction).
     """
@@ -124,6 +182,10 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
     n = ref.n_steps
     qr1, qr2 = _refs(ref, n)
     start = checkpoint.restore(controller, opt, res) if checkpoint is not None else 0
+
+    def stop(mse: float) -> bool:
+        return cfg.stop_at_mse is not None and mse <= cfg.stop_at_mse
+
     bar = tqdm(range(start, cfg.epochs), desc=f"controller/{stage}", disable=not progress, leave=False,
                dynamic_ncols=True, initial=start, total=cfg.epochs)
     for ep in bar:
@@ -136,6 +198,9 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
             r_mon = qr1 if qr1.dim() == 2 else qr1.reshape(-1, n, 3)[0]
             mse = float(pose_sq_error(r_mon, q_mon[1:]).mean())
             res.record(mse, ep, controller, cfg.keep_best, stage)
+            if stop(mse):  # the weights that scored it, before this epoch's updates
+                res.model_history.append(float("nan"))
+                break
             state = None
             if jacobian == "predictor":
                 _, (_, *state) = predictor.record_states(ro.u, ro.q)
@@ -173,6 +238,8 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
         bar.set_postfix(mse=f"{mse:.2e}", refresh=False)
         if checkpoint is not None:
             checkpoint.after_epoch(ep, controller, opt, res)
+        if stop(mse):
+            break
     bar.close()
     if cfg.keep_best and res.best_state is not None:
         controller.load_state_dict(res.best_state)
@@ -183,6 +250,12 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
 def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, frame, params,
                   stage, ep):
     """The paper's rule: a gradient step after every control step, then the plant moves."""
+    fast = _fast_online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, frame)
+    if fast is not None:
+        mse, model_mse, finite = fast
+        if not finite or not math.isfinite(mse):
+            raise Diverged(stage, ep, "non-finite weights or tracking error (per-step SGD)")
+        return mse, model_mse
     q = q0
     u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
     state = None if predictor is None else predictor.initial_state(q0.shape[:-1])
@@ -209,8 +282,211 @@ def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, 
 
 
 def _check(loss, params, stage, ep):
+    # one reduction and one host sync for the loss and every gradient
+    grads = [p.grad.reshape(-1) for p in params if p.grad is not None]
+    if bool(torch.isfinite(torch.cat([loss.detach().reshape(1)] + grads)).all()):
+        return
     if not torch.isfinite(loss):
         raise Diverged(stage, ep, f"non-finite loss {loss.item()}")
-    for p in params:
-        if p.grad is not None and not torch.isfinite(p.grad).all():
-            raise Diverged(stage, ep, "non-finite gradient")
+    raise Diverged(stage, ep, "non-finite gradient")
+
+
+@script
+def _fast_loop(q0: torch.Tensor, rq: torch.Tensor, rd: torch.Tensor, A: torch.Tensor, a: torch.Tensor,
+               B: torch.Tensor, b: torch.Tensor, P: torch.Tensor, PC: torch.Tensor, p: torch.Tensor,
+               alpha: torch.Tensor, beta: torch.Tensor, PW: torch.Tensor, pw: torch.Tensor,
+               Ts: float, L: float):
+    """Feature-major (rows = quantities, columns = robots) closed loop with every constant
+    folded into the weights; see :func:`fast_closed_loop`."""
+    n = rq.shape[0]
+    Bn = q0.shape[1]
+    x, y, th = q0[0], q0[1], q0[2]
+    ur = torch.zeros_like(x)
+    ul = torch.zeros_like(x)
+    hco = torch.zeros((PC.shape[0], Bn), dtype=q0.dtype)
+    h = torch.zeros_like(hco)
+    qs = [q0]
+    us: list[torch.Tensor] = []
+    qm: list[torch.Tensor] = []
+    qcur = q0
+    two_pi = 2.0 * 3.141592653589793
+    inv_two_pi = 1.0 / two_pi
+    inv_L = 1.0 / L
+    for k in range(n):
+        c, s = torch.cos(th), torch.sin(th)
+        dx, dy = rq[k, 0] - x, rq[k, 1] - y
+        dt = rq[k, 2] - th
+        dt = dt - two_pi * torch.round(dt * inv_two_pi)
+        z = torch.stack((c * dx + s * dy, c * dy - s * dx, dt,
+                         c * rd[k, 0] + s * rd[k, 1], c * rd[k, 1] - s * rd[k, 0], ur, ul), 0)
+        u = torch.addmm(b, B, torch.tanh(torch.addmm(a[:, k:k + 1], A, z)))
+        ur, ul = u[0], u[1]
+        # predictor (series-parallel: the measured pose is its input), then the plant
+        hco = hco * alpha + h * beta
+        h = torch.tanh(torch.addmm(torch.addmm(p, PC, hco), P, torch.cat((u, qcur), 0)))
+        qm.append(torch.addmm(pw, PW, h) + qcur)
+        v, w = (ur + ul) * 0.5, (ur - ul) * inv_L
+        x, y, th = x + Ts * (v * c), y + Ts * (v * s), th + Ts * w
+        qcur = torch.stack((x, y, th), 0)
+        qs.append(qcur)
+        us.append(u)
+    return torch.stack(qs, 0), torch.stack(us, 0), torch.stack(qm, 0)
+
+
+@torch.inference_mode()
+def fast_closed_loop(controller: Controller, predictor: Predictor | None, plant: Unicycle, ref: Reference,
+                     q0: torch.Tensor, n_steps: int | None = None, dtype: torch.dtype = torch.float32):
+    """A no-gradient closed loop for many robots at once (evaluation, Monte-Carlo), the
+    frozen predictor running beside each robot: returns poses (R, N+1, 3), controls
+    (R, N, 2) and the predictor's one-step predictions (R, N, 3).
+
+    Same maths as :func:`closed_loop` (+ ``predictor.step``), rearranged for speed:
+    feature-major tensors (rows = quantities, columns = robots), the input/output scalings
+    and the bipolar 1/2 folded into the weights, reference terms precomputed, the heading
+    wrap as a rounding, cos/sin shared by the controller and the plant, scripted and by
+    default in float32; so it agrees with :func:`closed_loop` to float32 rounding, not bit
+    for bit. Needs an MLPController (error inputs, bipolar) and a ModifiedElman
+    (bipolar, pose features, increment target) or no predictor; q0 is (R, 3).
+    """
+    from .models.elman import ModifiedElman
+
+    if not _fusable(controller):
+        raise ValueError("fast_closed_loop needs MLPController(inputs='error', activation='bipolar')")
+    n = ref.n_steps if n_steps is None else n_steps
+    qr1, qr2 = _refs(ref, n)
+    if qr1.dim() != 2:
+        raise ValueError("fast_closed_loop needs one reference shared by all robots")
+    f64 = torch.float64
+    c = controller
+    # z = [ex, ey, eth, fx, fy, ur, ul] (the reference heading increment is a per-step bias)
+    V = c.V.to(f64)
+    ds = c.d_scale2.to(f64)
+    us_, uc = c.u_scale.to(f64).expand(2), c.u_centre.to(f64).expand(2)
+    cols = [0, 1, 2, 3, 4]
+    A = 0.5 * torch.cat((V[:, cols] / ds[cols], V[:, 6:] / us_), 1)
+    dr = (qr2 - qr1).to(f64)
+    a = 0.5 * (V[:, 5:6] * (dr[:, 2] / ds[5])[None, :] - c.Vb.to(f64)[:, None]
+               - (V[:, 6:] @ (uc / us_))[:, None])
+    B = us_[:, None] * c.W.to(f64)
+    b = (uc - us_ * c.Wb.to(f64))[:, None]
+    if predictor is None:
+        H = 1
+        P = torch.zeros(H, 5, dtype=f64)
+        PC, p, al, be = torch.zeros(H, H, dtype=f64), torch.zeros(H, 1, dtype=f64), torch.zeros(H, 1, dtype=f64), \
+            torch.zeros(H, 1, dtype=f64)
+        PW, pw = torch.zeros(3, H, dtype=f64), torch.zeros(3, 1, dtype=f64)
+    else:
+        e = predictor
+        if not (type(e) is ModifiedElman and e.act_name == "bipolar" and e.features_kind == "pose"
+                and e.target == "increment"):
+            raise ValueError("fast_closed_loop needs a ModifiedElman (bipolar, pose features, increment)")
+        VH = e.VH.to(f64)
+        scale_in = torch.cat((e.u_scale.to(f64).expand(2), e.q_scale.to(f64)))
+        centre_in = torch.cat((e.u_centre.to(f64).expand(2), e.q_centre.to(f64)))
+        P = 0.5 * VH / scale_in
+        p = 0.5 * (-(VH @ (centre_in / scale_in)) - e.Vb.to(f64))[:, None]
+        PC = 0.5 * e.VC.to(f64)
+        al, be = e.alpha.to(f64)[:, None], e.beta.to(f64)[:, None]
+        d = e.d_scale.to(f64)
+        PW, pw = d[:, None] * e.W.to(f64), (-d * e.Wb.to(f64))[:, None]
+    args = [t.to(dtype).contiguous() for t in (A, a, B, b, P, PC, p, al, be, PW, pw)]
+    q0t = q0.reshape(-1, 3).to(dtype).mT.contiguous()
+    rd = dr[:, :2].to(dtype).contiguous()
+    qs, us, qm = _fast_loop(q0t, qr1.to(dtype).contiguous(), rd, *args, float(plant.Ts), float(plant.L))
+    return qs.permute(2, 0, 1), us.permute(2, 0, 1), qm.permute(2, 0, 1)
+
+
+@script
+def _online_epoch_sgd(q0: torch.Tensor, qr1: torch.Tensor, dr: torch.Tensor,
+                      V: torch.Tensor, Vb: torch.Tensor, W: torch.Tensor, Wb: torch.Tensor,
+                      u_c: torch.Tensor, u_s: torch.Tensor, d_scale2: torch.Tensor,
+                      VH: torch.Tensor, VC: torch.Tensor, PVb: torch.Tensor, PW: torch.Tensor, PWb: torch.Tensor,
+                      alpha: torch.Tensor, beta: torch.Tensor, q_c: torch.Tensor, q_s: torch.Tensor,
+                      d_scale: torch.Tensor, lr: float, literal: bool, Ts: float, L: float):
+    """:func:`_online_epoch` for MLPController (error inputs, bipolar) through a
+    ModifiedElman (bipolar, pose features, increment target) with plain SGD, gradients
+    written out (eq. 37-49): no autograd graph per control step. q0 is (B, 3); returns
+    (summed tracking sq. error of robot 0, summed model sq. error of robot 0, finite)."""
+    B = q0.shape[0]
+    q = q0
+    u_prev = torch.zeros((B, 2), dtype=q0.dtype)
+    hco = torch.zeros((B, VC.shape[0]), dtype=q0.dtype)
+    h = torch.zeros_like(hco)
+    sq = torch.zeros((), dtype=q0.dtype)
+    msq = torch.zeros((), dtype=q0.dtype)
+    inv_B = 1.0 / B
+    for k in range(qr1.shape[0]):
+        r1 = qr1[k]
+        # controller (MLPController.features + forward)
+        un = (u_prev - u_c) / u_s
+        th = q[:, 2:3]
+        c, s = torch.cos(th), torch.sin(th)
+        d1 = r1 - q
+        d = torch.cat((d1, dr[k].expand_as(d1)), dim=-1)
+        x, y, t = d[:, 0::3], d[:, 1::3], d[:, 2::3]
+        t1 = t[:, :1]
+        t = torch.cat((torch.atan2(torch.sin(t1), torch.cos(t1)), t[:, 1:]), dim=-1)
+        e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
+        z = torch.cat((e / d_scale2, un), dim=-1)
+        hc = torch.tanh(0.5 * (z @ V.t() - Vb))
+        u = u_c + u_s * (hc @ W.t() - Wb)
+        # predictor step from the measured pose
+        hco = hco * alpha + h * beta
+        G = torch.cat(((u - u_c) / u_s, (q - q_c) / q_s), dim=-1)
+        h = torch.tanh(0.5 * (G @ VH.t() + hco @ VC.t() - PVb))
+        q_m = q + d_scale * (h @ PW.t() - PWb)
+        # d loss / d q_m (the loss is the mean over robots of eq. 32)
+        dx, dy = r1[0] - q_m[:, 0], r1[1] - q_m[:, 1]
+        dth = r1[2] - q_m[:, 2]
+        dth = torch.atan2(torch.sin(dth), torch.cos(dth))
+        if literal:
+            cm, sm = torch.cos(q_m[:, 2]), torch.sin(q_m[:, 2])
+            g_qm = -torch.stack((cm * dx + sm * dy, -sm * dx + cm * dy, dth), dim=-1) * inv_B
+        else:
+            g_qm = -torch.stack((dx, dy, dth), dim=-1) * inv_B
+        # back through the frozen predictor to u
+        dnet = ((g_qm * d_scale) @ PW) * (0.5 * (1.0 - h * h))
+        g_u = (dnet @ VH[:, :2]) / u_s
+        # and through the controller to its weights
+        g_uff = g_u * u_s
+        dnet_c = (g_uff @ W) * (0.5 * (1.0 - hc * hc))
+        W.sub_(lr * (g_uff.t() @ hc))
+        Wb.add_(g_uff.sum(0), alpha=lr)
+        V.sub_(lr * (dnet_c.t() @ z))
+        Vb.add_(dnet_c.sum(0), alpha=lr)
+        # the plant moves with the applied control
+        vr, vl = u[:, 0], u[:, 1]
+        v, w = (vr + vl) / 2.0, (vr - vl) / L
+        th0 = q[:, 2]
+        q = q + Ts * torch.stack((v * torch.cos(th0), v * torch.sin(th0), w), dim=-1)
+        eq = r1 - q[0]
+        eq_th = torch.atan2(torch.sin(eq[2:]), torch.cos(eq[2:]))
+        sq = sq + eq[0] * eq[0] + eq[1] * eq[1] + eq_th[0] * eq_th[0]
+        msq = msq + dx[0] * dx[0] + dy[0] * dy[0] + dth[0] * dth[0]
+        u_prev = u
+    finite = bool(torch.isfinite(V).all()) and bool(torch.isfinite(W).all()) and bool(torch.isfinite(sq))
+    return sq, msq, finite
+
+
+def _fast_online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, frame):
+    """The written-out-gradient version of :func:`_online_epoch` when it applies, else None."""
+    from .models.elman import ModifiedElman
+
+    e = predictor
+    if not (_fusable(controller) and jacobian == "predictor" and type(e) is ModifiedElman
+            and e.act_name == "bipolar" and e.features_kind == "pose" and e.target == "increment"
+            and type(plant) is Unicycle and type(opt) is torch.optim.SGD and qr1.dim() == 2
+            and q0.dim() <= 2 and all(p.requires_grad for p in controller.parameters())):
+        return None
+    from .identification import _plain_sgd
+
+    if not _plain_sgd(opt):
+        return None
+    c = controller
+    qb = q0.reshape(-1, 3)
+    with torch.no_grad():
+        sq, msq, finite = _online_epoch_sgd(
+            qb, qr1[:n], (qr2 - qr1)[:n], c.V, c.Vb, c.W, c.Wb, c.u_centre, c.u_scale, c.d_scale2,
+            e.VH, e.VC, e.Vb, e.W, e.Wb, e.alpha, e.beta, e.q_centre, e.q_scale, e.d_scale,
+            float(opt.param_groups[0]["lr"]), frame == "literal", float(plant.Ts), float(plant.L))
+    return float(sq) / n, float(msq) / n, finite

@@ -148,6 +148,15 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
 def _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep) -> float:
     """The paper's rule: one gradient step after every pattern, state carried forward."""
     S, T = data.u.shape[0], data.u.shape[-2]
+    fast = getattr(predictor, "fast_sgd_epoch", None)
+    if fast is not None and type(opt) is torch.optim.SGD and data.u.dim() == 3 and _plain_sgd(opt):
+        # written-out gradients, no autograd graph per pattern (same rule, ~20x faster)
+        out = fast(data.u, data.q, opt.param_groups[0]["lr"], parallel)
+        if out is not None:
+            mse, finite = out
+            if not finite or not math.isfinite(mse):
+                raise Diverged(stage, ep, "non-finite weights (per-pattern SGD)")
+            return mse
     sq = 0.0
     for s in range(S):
         u, q = data.u[s], data.q[s]
@@ -169,9 +178,17 @@ def _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep) -> flo
     return sq / (S * T)
 
 
+def _plain_sgd(opt) -> bool:
+    g = opt.param_groups
+    return len(g) == 1 and not g[0].get("momentum") and not g[0].get("weight_decay") \
+        and not g[0].get("nesterov") and not g[0].get("maximize")
+
+
 def _check_finite(loss, params, stage, ep):
+    # one reduction and one host sync for the loss and every gradient
+    grads = [p.grad.reshape(-1) for p in params if p.grad is not None]
+    if bool(torch.isfinite(torch.cat([loss.detach().reshape(1)] + grads)).all()):
+        return
     if not torch.isfinite(loss):
         raise Diverged(stage, ep, f"non-finite loss {loss.item()}")
-    for p in params:
-        if p.grad is not None and not torch.isfinite(p.grad).all():
-            raise Diverged(stage, ep, "non-finite gradient")
+    raise Diverged(stage, ep, "non-finite gradient")

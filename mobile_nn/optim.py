@@ -31,6 +31,8 @@ class StageConfig:
         keep_best: restore the weights of the epoch with the lowest monitored MSE.
         updates_per_epoch: with ``batched``, split the patterns into this many
             consecutive chunks, one update each.
+        stop_at_mse: controller stage only: stop early at the first epoch whose monitored
+            closed-loop tracking MSE is <= this (None: run every epoch).
     """
 
     epochs: int = 100
@@ -41,11 +43,15 @@ class StageConfig:
     lr_final: float = 0.1
     keep_best: bool = True
     updates_per_epoch: int = 1
+    stop_at_mse: float | None = None
 
     def __post_init__(self):
-        if not (isinstance(self.epochs, int) and self.epochs >= 0):
+        def number(v):  # a real number, not a bool or a string (ValueError below, never TypeError)
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+        if not (isinstance(self.epochs, int) and not isinstance(self.epochs, bool) and self.epochs >= 0):
             raise ValueError(f"epochs must be a non-negative integer, got {self.epochs!r}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
+        if not (number(self.lr) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
@@ -53,15 +59,24 @@ class StageConfig:
             raise ValueError(f"mode must be 'batched' or 'per_pattern', got {self.mode!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
-        if not (math.isfinite(self.lr_final) and 0 < self.lr_final <= 1):
+        if not (number(self.lr_final) and math.isfinite(self.lr_final) and 0 < self.lr_final <= 1):
             raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final!r}")
-        if not (isinstance(self.updates_per_epoch, int) and self.updates_per_epoch >= 1):
+        if not (isinstance(self.updates_per_epoch, int) and not isinstance(self.updates_per_epoch, bool)
+                and self.updates_per_epoch >= 1):
             raise ValueError(f"updates_per_epoch must be an integer >= 1, got {self.updates_per_epoch!r}")
+        if not isinstance(self.keep_best, bool):
+            raise ValueError(f"keep_best must be true or false, got {self.keep_best!r}")
+        if self.stop_at_mse is not None and not (
+                isinstance(self.stop_at_mse, (int, float)) and not isinstance(self.stop_at_mse, bool)
+                and math.isfinite(self.stop_at_mse) and self.stop_at_mse > 0):
+            raise ValueError(f"stop_at_mse must be a positive finite number or null, got {self.stop_at_mse!r}")
 
 
 def make_optimizer(params, cfg: StageConfig) -> torch.optim.Optimizer:
     if cfg.optimizer == "adam":
-        return torch.optim.Adam(params, lr=cfg.lr)
+        # foreach: one multi-tensor kernel per Adam op instead of a Python loop over the
+        # parameters (the same numbers, bit for bit)
+        return torch.optim.Adam(params, lr=cfg.lr, foreach=True)
     if cfg.optimizer == "lbfgs":
         return torch.optim.LBFGS(params, lr=cfg.lr, max_iter=cfg.updates_per_epoch, history_size=20,
                                  line_search_fn="strong_wolfe")

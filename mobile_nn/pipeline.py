@@ -27,7 +27,7 @@ from .signals import HybridPRBS
 from .tb import Logger, flat_hparams
 from .trajectories import Trajectory
 
-__all__ = ["Parts", "run_training", "seed_generators", "DTYPES", "PAPER"]
+__all__ = ["Parts", "run_training", "run_single", "seed_generators", "DTYPES", "PAPER"]
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -62,6 +62,19 @@ def stage_config(d: dict) -> StageConfig:
 
 
 def run_training(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = False) -> dict:
+    """One training run, or with ``cfg['population'] = N > 1`` a population of N
+    independently seeded runs (see :func:`mobile_nn.population.run_population`)."""
+    n = int(cfg.get("population", 1) or 1)
+    if n < 1:
+        raise ValueError(f"population must be an integer >= 1, got {cfg.get('population')!r}")
+    if n > 1:
+        from .population import run_population
+
+        return run_population(parts, cfg, out_dir, resume=resume)
+    return run_single(parts, cfg, out_dir, resume=resume)
+
+
+def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = False) -> dict:
     """Run identification and controller training, evaluate, write every output.
 
     Each stage writes crash-safe checkpoints under ``out_dir/checkpoints``; with

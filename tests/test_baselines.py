@@ -136,7 +136,10 @@ def test_kanayama_yaml_matches_the_defaults():
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.load(CONF / "kanayama.yaml")
+    # the controller yamls interpolate ${robot.L} / ${robot.Ts}: resolve them beside the robot config
+    root = OmegaConf.merge({"robot": OmegaConf.load(CONF.parent / "robot" / "unicycle.yaml")},
+                           {"controller": OmegaConf.load(CONF / "kanayama.yaml")})
+    cfg = root.controller
     assert cfg.kind == "kanayama"
     k = instantiate(cfg.tracker)
     d = Kanayama()
@@ -270,7 +273,10 @@ def test_nmpc_yaml_matches_the_defaults():
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.load(CONF / "nmpc.yaml")
+    # the controller yamls interpolate ${robot.L} / ${robot.Ts}: resolve them beside the robot config
+    root = OmegaConf.merge({"robot": OmegaConf.load(CONF.parent / "robot" / "unicycle.yaml")},
+                           {"controller": OmegaConf.load(CONF / "nmpc.yaml")})
+    cfg = root.controller
     assert cfg.kind == "nmpc"
     n, d = instantiate(cfg.tracker), NMPC()
     assert isinstance(n, NMPC)

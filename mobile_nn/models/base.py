@@ -20,6 +20,30 @@ def bipolar(x: torch.Tensor) -> torch.Tensor:
 ACTIVATIONS = {"bipolar": bipolar, "logistic": torch.sigmoid, "tanh": torch.tanh}
 
 
+def script(fn):
+    """``torch.jit.script`` without its deprecation warning, run without the profiling
+    executor (TorchScript removes the Python interpreter from the per-step loops here; the
+    scripted functions are plain aten ops, so they give the eager ops' numbers)."""
+    import warnings
+
+    import functools
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        scripted = torch.jit.script(fn)
+
+    @functools.wraps(fn)
+    def run(*args):
+        # the plain TorchScript interpreter: the profiling executor's warm-up (profiling
+        # runs, then re-optimising the graph) costs more than it saves on these tiny-tensor
+        # loops, which have nothing for it to fuse on the CPU
+        with torch.jit.optimized_execution(False):
+            return scripted(*args)
+
+    run.scripted = scripted
+    return run
+
+
 def get_activation(name: str):
     if name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r}; known: {', '.join(ACTIVATIONS)}")

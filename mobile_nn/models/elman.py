@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from ..scaling import Scaling
-from .base import Predictor, State, get_activation, uniform_
+from .base import Predictor, State, get_activation, script, uniform_
 
 __all__ = ["ModifiedElman", "pose_features"]
 
@@ -130,6 +130,18 @@ class ModifiedElman(Predictor):
                 "scaling": self.scaling.as_dict()}
 
 
+    def fast_sgd_epoch(self, u: torch.Tensor, q: torch.Tensor, lr: float, parallel: bool):
+        """The per-pattern SGD epoch without autograd (see :func:`_sgd_epoch`), or None when
+        this network is not the one it is written for. Returns (MSE, finite)."""
+        if not (self.act_name == "bipolar" and self.features_kind == "pose" and self.target == "increment"
+                and all(p.requires_grad for p in (self.VH, self.VC, self.Vb, self.W, self.Wb))):
+            return None
+        with torch.no_grad():
+            sq, finite = _sgd_epoch(u, q, self.VH, self.VC, self.Vb, self.W, self.Wb, self.alpha, self.beta,
+                                    self.u_centre, self.u_scale, self.q_centre, self.q_scale, self.d_scale,
+                                    float(lr), bool(parallel))
+        return float(sq) / (u.shape[0] * u.shape[1]), finite
+
     @torch.no_grad()
     def record_states(self, u, q, q0=None, parallel=False):
         # Series-parallel fast path: the inputs are known for all k, so their projection is
@@ -140,16 +152,68 @@ class ModifiedElman(Predictor):
         q_in = q[..., :T, :]
         pre = 0.5 * (self.inputs(u, q_in) @ self.VH.mT - self.Vb)
         vc_half = 0.5 * self.VC.mT
-        hco = self.VC.new_zeros(pre.shape[:-2] + (self.hidden,))
-        h = hco
-        hcos, hs = [], []
-        alpha, beta = self.alpha, self.beta
-        for k in range(T):
-            hcos.append(hco)
-            hs.append(h)
-            hco = hco * alpha + h * beta
-            h = torch.tanh(pre[..., k, :] + hco @ vc_half)
-        hs.append(h)
-        h_all = torch.stack(hs[1:], dim=-2)
+        hco_all, h_before, h_all = _context_recurrence(pre, vc_half, self.alpha, self.beta)
         preds = self.decode(h_all @ self.W.mT - self.Wb, q_in)
-        return preds, [q_in, torch.stack(hcos, dim=-2), torch.stack(hs[:-1], dim=-2)]
+        return preds, [q_in, hco_all, h_before]
+
+
+@script
+def _context_recurrence(pre: torch.Tensor, vc_half: torch.Tensor, alpha: torch.Tensor,
+                        beta: torch.Tensor):
+    """hco(k) = alpha hco(k-1) + beta h(k-1), h(k) = tanh(pre(k) + hco(k) VC^T / 2) over the
+    time axis -2 of ``pre``: the context states before each step, the hidden states before
+    and after each step (the eager loop's ops, scripted: no interpreter per step)."""
+    hco = torch.zeros(pre.shape[:-2] + [vc_half.shape[-1]], dtype=pre.dtype)
+    h = hco
+    hcos: list[torch.Tensor] = []
+    hs: list[torch.Tensor] = []
+    for k in range(pre.shape[-2]):
+        hcos.append(hco)
+        hs.append(h)
+        hco = hco * alpha + h * beta
+        h = torch.tanh(pre[..., k, :] + hco @ vc_half)
+    hs.append(h)
+    return torch.stack(hcos, dim=-2), torch.stack(hs[:-1], dim=-2), torch.stack(hs[1:], dim=-2)
+
+
+@script
+def _sgd_epoch(u: torch.Tensor, q: torch.Tensor, VH: torch.Tensor, VC: torch.Tensor, Vb: torch.Tensor,
+               W: torch.Tensor, Wb: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor,
+               u_c: torch.Tensor, u_s: torch.Tensor, q_c: torch.Tensor, q_s: torch.Tensor,
+               d_scale: torch.Tensor, lr: float, parallel: bool):
+    """One epoch of the paper's per-pattern rule for the bipolar / pose-features /
+    increment-target network, gradients written out (eq. 15-26 in network units: the loss
+    of ``identification._scaled_loss``), the weights updated in place after every pattern
+    as ``SGD`` would. Returns (summed pose squared error, all losses finite)."""
+    S, T = u.shape[0], u.shape[1]
+    H = VC.shape[0]
+    sq = torch.zeros((), dtype=u.dtype)
+    finite = True
+    un_all = (u - u_c) / u_s
+    for s in range(S):
+        hco = torch.zeros(H, dtype=u.dtype)
+        h = torch.zeros(H, dtype=u.dtype)
+        q_in = q[s, 0]
+        for k in range(T):
+            if not parallel:
+                q_in = q[s, k]
+            hco = alpha * hco + beta * h
+            G = torch.cat((un_all[s, k], (q_in - q_c) / q_s))
+            h = torch.tanh(0.5 * (VH @ G + VC @ hco - Vb))
+            O = W @ h - Wb
+            q_hat = q_in + d_scale * O
+            dq = q[s, k + 1] - q_hat
+            dth = torch.atan2(torch.sin(dq[2:]), torch.cos(dq[2:]))
+            e = torch.cat((dq[:2], dth)) / d_scale
+            # d loss / d O = -e (increment target: dq_hat/dO = d_scale cancels the 1/d_scale)
+            gO = -e
+            dnet = (W.t() @ gO) * (0.5 * (1.0 - h * h))
+            W.sub_(lr * torch.outer(gO, h))
+            Wb.add_(gO, alpha=lr)
+            VH.sub_(lr * torch.outer(dnet, G))
+            VC.sub_(lr * torch.outer(dnet, hco))
+            Vb.add_(dnet, alpha=lr)
+            sq = sq + (dq[0] * dq[0] + dq[1] * dq[1] + dth[0] * dth[0])
+            q_in = q_hat
+        finite = finite and bool(torch.isfinite(VH).all()) and bool(torch.isfinite(W).all())
+    return sq, finite
