@@ -30,7 +30,7 @@ hydra:
   run:
     dir: outputs/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
   sweep:
-    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false

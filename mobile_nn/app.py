@@ -77,16 +77,23 @@ def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> No
         GlobalHydra.instance().clear()
 
 
-def _require_positive(cfg: DictConfig, key: str, integer: bool = False, allow_zero: bool = False) -> None:
+def _require_positive(cfg: DictConfig, key: str, integer: bool = False, allow_zero: bool = False,
+                      at_most: float | None = None) -> None:
     v = OmegaConf.select(cfg, key)
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
-        v >= 0 if allow_zero else v > 0)
+    try:  # math.isfinite raises OverflowError for an int beyond the float range
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
+            v >= 0 if allow_zero else v > 0)
+    except OverflowError:
+        ok = False
     if integer:
         ok = ok and float(v).is_integer() and v < 2 ** 31
+    if at_most is not None:
+        ok = ok and v <= at_most
     if not ok:
         what = "a non-negative" if allow_zero else "a positive"
         shown = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
-        raise ConfigError(f"{key}={shown!r}: must be {what} {'integer' if integer else 'finite number'}")
+        bound = "" if at_most is None else f" <= {at_most:g}"
+        raise ConfigError(f"{key}={shown!r}: must be {what} {'integer' if integer else 'finite number'}{bound}")
 
 
 def validate(cfg: DictConfig) -> None:
@@ -108,7 +115,10 @@ def validate(cfg: DictConfig) -> None:
         return repr(OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v)
 
     def real(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        try:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        except OverflowError:  # an int beyond the float range
+            return False
 
     def listlike(v):
         return isinstance(v, (list, tuple)) or OmegaConf.is_list(v)
@@ -176,11 +186,6 @@ def validate(cfg: DictConfig) -> None:
     positive("checkpoint.every", integer=True, allow_zero=True)
     flag("progress")
     flag("figures")
-    objective = get("objective")
-    if objective is not absent and not (isinstance(objective, str) and objective.startswith(
-            ("tracking.", "predictor.", "controller.", "population."))):
-        raise ConfigError(f"objective={show(objective)}: must name a metric of metrics.json, "
-                          f"e.g. tracking.mse or predictor.parallel_mse")
     kill = get("debug.kill_after")
     if kill is not absent and kill is not None:
         stage, _, epoch = str(kill).partition(":") if isinstance(kill, str) else ("", "", "")
@@ -193,7 +198,9 @@ def validate(cfg: DictConfig) -> None:
     _require_positive(cfg, "robot.Ts")
 
     # ---------------------------------------------------------------- predictor
-    _require_positive(cfg, "predictor.hidden", integer=True)
+    max_units = 4096  # a hidden-by-hidden matrix of this size is already 128 MiB
+    _require_positive(cfg, "predictor.hidden", integer=True, at_most=max_units)
+    text("predictor.name")
     one_of("predictor.activation", list(ACTIVATIONS))
     text("predictor.features")  # which names exist depends on the model (its constructor checks)
     one_of("predictor.target", ["increment", "absolute"])
@@ -207,7 +214,8 @@ def validate(cfg: DictConfig) -> None:
     _require_positive(cfg, "excitation.n_sequences", integer=True)
 
     # ---------------------------------------------------------------- controller
-    _require_positive(cfg, "controller.model.hidden", integer=True)
+    _require_positive(cfg, "controller.model.hidden", integer=True, at_most=max_units)
+    text("controller.model.name")
     text("controller.model.inputs")
     one_of("controller.model.activation", list(ACTIVATIONS))
     positive("controller.model.init_scale")
@@ -418,6 +426,16 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
         raise ConfigError(f"dtype={cfg.get('dtype')!r}: must be one of {list(DTYPES)}")
     _require_positive(cfg, "robot.L")
     _require_positive(cfg, "robot.Ts")
+    _require_positive(cfg, "threads", integer=True)
+    for flag in ("progress", "figures", "animate", "controller.adapt"):
+        v = OmegaConf.select(cfg, flag)
+        if v is not None and not isinstance(v, bool):
+            raise ConfigError(f"{flag}={v!r}: must be true or false")
+    for key, allowed in (("controller.frame", ("exact", "literal")), ("controller.adapt_optimizer", ("sgd", "adam")),
+                         ("controller.adapt_error", ("measured", "model"))):
+        v = OmegaConf.select(cfg, key)
+        if v is not None and v not in allowed:
+            raise ConfigError(f"{key}={v!r}: must be one of {', '.join(allowed)}")
     robot = _instantiate(cfg, "robot")
     trajectory = _instantiate(cfg, "trajectory")
     scenario = _instantiate(cfg, "scenario")

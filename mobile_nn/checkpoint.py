@@ -68,27 +68,39 @@ def load_checkpoint(path) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"refused to load {path}: not a weights-only checkpoint ({first})") from None
-    except Exception as e:  # truncated or foreign file
-        raise CheckpointError(f"cannot read checkpoint {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
-    if not isinstance(payload, dict) or "state_dict" not in payload:
+        # torch's message spans several lines and advises weights_only=False; report only
+        # the line that says what the file asked for (e.g. "unsupported GLOBAL posix.system")
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        why = next((ln for ln in lines if "GLOBAL" in ln or "nsupported" in ln), None) or next(
+            (ln for ln in lines if not ln.startswith("Weights only load failed")), type(e).__name__)
+        raise CheckpointError(f"refused to load {path}: not a weights-only checkpoint, it would run code "
+                              f"or build objects on load ({why.rstrip('.')}); it was not loaded") from None
+    except Exception as e:  # truncated, empty or foreign file
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        why = f"{type(e).__name__}: {lines[0]}" if lines else f"{type(e).__name__} (empty or truncated file)"
+        raise CheckpointError(f"cannot read checkpoint {path}: {why}") from None
+    if not isinstance(payload, dict) or not isinstance(payload.get("state_dict"), dict):
         raise CheckpointError(f"{path} is not a mobile-nn checkpoint (no state_dict)")
     return payload
 
 
 def load_into(model: torch.nn.Module, payload: dict, path="checkpoint") -> None:
     """Copy a loaded state dict into ``model``, naming any shape or key mismatch."""
-    sd = payload["state_dict"]
+    sd = payload.get("state_dict") if isinstance(payload, dict) else None
+    if not isinstance(sd, dict):
+        raise CheckpointError(f"{path} is not a mobile-nn checkpoint (no state_dict)")
     own = model.state_dict()
     missing = sorted(set(own) - set(sd))
     unexpected = sorted(set(sd) - set(own))
     if missing or unexpected:
         raise CheckpointError(f"{path} does not fit the model: missing {missing}, unexpected {unexpected}")
-    for k, v in sd.items():
-        if tuple(v.shape) != tuple(own[k].shape):
-            raise CheckpointError(f"{path} does not fit the model: {k} has shape {tuple(v.shape)} "
-                                  f"in the file but {tuple(own[k].shape)} in the config")
+    not_tensors = sorted(k for k, v in sd.items() if not isinstance(v, torch.Tensor))
+    if not_tensors:
+        raise CheckpointError(f"{path} does not fit the model: {', '.join(not_tensors)} not tensors")
+    bad = [f"{k} has shape {tuple(v.shape)} in the file but {tuple(own[k].shape)} in the config"
+           for k, v in sd.items() if tuple(v.shape) != tuple(own[k].shape)]
+    if bad:
+        raise CheckpointError(f"{path} does not fit the model: {'; '.join(bad)}")
     model.load_state_dict(sd)
 
 

@@ -80,14 +80,19 @@ class Unicycle:
     def __post_init__(self):
         for name in ("L", "Ts"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
+            try:
+                f = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else float("nan")
+            except OverflowError:  # an int beyond the float range
+                f = float("inf")
+            if not (f > 0 and f != float("inf")):
                 raise ValueError(f"robot.{name} must be a positive finite number, got {v!r}")
+            object.__setattr__(self, name, f)  # an int computes as a float (torch cannot take a huge int)
 
     def derivative(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Eq. 4: qdot (..., 3) for pose (..., 3) and wheel speeds (..., 2)."""
         vw = wheels_to_body(u, self.L)
-        th = q[..., 2]
-        return torch.stack((vw[..., 0] * torch.cos(th), vw[..., 0] * torch.sin(th), vw[..., 1]), dim=-1)
+        v, w, th = torch.broadcast_tensors(vw[..., 0], vw[..., 1], q[..., 2])
+        return torch.stack((v * torch.cos(th), v * torch.sin(th), w), dim=-1)
 
     def step(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One sample: q(k+1) = q(k) + Ts * qdot(q(k), u(k)); differentiable in q and u."""

@@ -43,12 +43,21 @@ class Disturbance:
     std: Sequence[float] = (0.0, 0.0)
 
     def __post_init__(self):
-        if self.kind not in ("none", "constant", "step", "random"):
+        if not (isinstance(self.kind, str) and self.kind in ("none", "constant", "step", "random")):
             raise ValueError(f"scenario.disturbance.kind must be none|constant|step|random, got {self.kind!r}")
+        for key, v in (("value", self.value), ("std", self.std)):
+            if isinstance(v, (str, bytes)) or not hasattr(v, "__iter__"):
+                raise ValueError(f"scenario.disturbance.{key} must be 2 finite numbers, got {v!r}")
         _finite_list("disturbance.value", self.value, 2)
         _finite_list("disturbance.std", self.std, 2, nonneg=True)
-        if not math.isfinite(self.time) or self.time < 0:
+        t = self.time
+        if not (isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) and t >= 0):
             raise ValueError(f"scenario.disturbance.time must be a non-negative number, got {self.time!r}")
+        # store numbers as floats (torch.tensor cannot take a Python int beyond int64)
+        object.__setattr__(self, "time", float(t))
+        for key in ("value", "std"):
+            v = getattr(self, key)
+            object.__setattr__(self, key, (tuple if isinstance(v, tuple) else list)(float(a) for a in v))
 
 
 @dataclass(frozen=True)
@@ -62,8 +71,9 @@ class Mismatch:
     def __post_init__(self):
         for k in ("L", "right_wheel", "left_wheel"):
             v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > -1):
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > -1):
                 raise ValueError(f"scenario.mismatch.{k} must be a finite fraction > -1, got {v!r}")
+            object.__setattr__(self, k, float(v))
 
 
 @dataclass(frozen=True)
@@ -87,18 +97,23 @@ class Dynamics:
     substeps: int = 10
 
     def __post_init__(self):
-        if self.kind not in ("none", "first_order", "pd"):
+        if not (isinstance(self.kind, str) and self.kind in ("none", "first_order", "pd")):
             raise ValueError(f"scenario.dynamics.kind must be none|first_order|pd, got {self.kind!r}")
         for k in ("mass", "inertia", "kp_v", "kp_w"):
             v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"scenario.dynamics.{k} must be positive, got {v!r}")
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise ValueError(f"scenario.dynamics.{k} must be a positive finite number, got {v!r}")
         for k in ("kd_v", "kd_w"):
             v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"scenario.dynamics.{k} must be non-negative, got {v!r}")
-        if int(self.substeps) < 1:
-            raise ValueError(f"scenario.dynamics.substeps must be >= 1, got {self.substeps!r}")
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"scenario.dynamics.{k} must be a non-negative finite number, got {v!r}")
+        n = self.substeps
+        if not (isinstance(n, (int, float)) and not isinstance(n, bool) and math.isfinite(n)
+                and float(n).is_integer() and 1 <= n < 2 ** 31):
+            raise ValueError(f"scenario.dynamics.substeps must be an integer >= 1, got {self.substeps!r}")
+        for k in ("mass", "inertia", "kp_v", "kp_w", "kd_v", "kd_w"):
+            object.__setattr__(self, k, float(getattr(self, k)))
+        object.__setattr__(self, "substeps", int(n))
 
 
 @dataclass(frozen=True)
@@ -125,13 +140,29 @@ class Scenario:
     name: str = "default"
 
     def __post_init__(self):
-        if not (isinstance(self.periods, (int, float)) and math.isfinite(self.periods) and self.periods > 0):
+        def real(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        if not (real(self.periods) and self.periods > 0):
             raise ValueError(f"scenario.periods must be a positive number, got {self.periods!r}")
+        for key, v in (("q0_offset", self.q0_offset), ("noise_std", self.noise_std)):
+            if isinstance(v, (str, bytes)) or not hasattr(v, "__iter__"):
+                raise ValueError(f"scenario.{key} must be 3 finite numbers, got {v!r}")
         _finite_list("q0_offset", self.q0_offset, 3)
         _finite_list("noise_std", self.noise_std, 3, nonneg=True)
-        if self.v_max is not None and not (isinstance(self.v_max, (int, float)) and math.isfinite(self.v_max)
-                                           and self.v_max > 0):
+        if self.v_max is not None and not (real(self.v_max) and self.v_max > 0):
             raise ValueError(f"scenario.v_max must be a positive number or null, got {self.v_max!r}")
+        # store numbers as floats (torch cannot take a Python int beyond int64)
+        object.__setattr__(self, "periods", float(self.periods))
+        if self.v_max is not None:
+            object.__setattr__(self, "v_max", float(self.v_max))
+        for key in ("q0_offset", "noise_std"):
+            v = getattr(self, key)
+            object.__setattr__(self, key, (tuple if isinstance(v, tuple) else list)(float(a) for a in v))
+        if not (real(self.seed) and float(self.seed).is_integer() and 0 <= self.seed < 2 ** 63):
+            raise ValueError(f"scenario.seed must be a non-negative integer, got {self.seed!r}")
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"scenario.name must be a non-empty string, got {self.name!r}")
         for k, cls in (("disturbance", Disturbance), ("mismatch", Mismatch), ("dynamics", Dynamics)):
             v = getattr(self, k)
             if isinstance(v, dict):
@@ -139,6 +170,9 @@ class Scenario:
                     object.__setattr__(self, k, cls(**v))
                 except TypeError as e:
                     raise ValueError(f"scenario.{k}: {e}") from None
+            elif not isinstance(v, cls):
+                raise ValueError(f"scenario.{k} must be a mapping of its knobs "
+                                 f"({', '.join(cls.__dataclass_fields__)}), got {v!r}")
 
     def true_plant(self, nominal: Unicycle) -> Unicycle:
         return Unicycle(L=nominal.L * (1.0 + self.mismatch.L), Ts=nominal.Ts)

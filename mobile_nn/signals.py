@@ -85,22 +85,57 @@ class HybridPRBS:
     max_trials: int = 2_000_000
 
     def __post_init__(self):
-        if int(self.n_patterns) < 2:
-            raise ValueError(f"excitation.n_patterns must be >= 2, got {self.n_patterns!r}")
-        if int(self.n_sequences) < 1:
-            raise ValueError(f"excitation.n_sequences must be >= 1, got {self.n_sequences!r}")
-        lo, hi = self.level_range
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise ValueError(f"excitation.level_range must be [lo, hi] with lo < hi, got {list(self.level_range)}")
-        if not (1 <= int(self.hold[0]) <= int(self.hold[1])):
-            raise ValueError(f"excitation.hold must be [min, max] with 1 <= min <= max, got {list(self.hold)}")
-        if not (math.isfinite(self.small_amplitude) and self.small_amplitude >= 0):
-            raise ValueError(f"excitation.small_amplitude must be >= 0, got {self.small_amplitude!r}")
+        # every check names the full config key and what is allowed, and raises ValueError
+        # only (never a TypeError from a value of the wrong type)
+        def is_num(v):
+            try:
+                return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            except OverflowError:  # an int beyond the float range
+                return False
+
+        def is_int(v):
+            return is_num(v) and float(v).is_integer() and abs(v) < 2 ** 31
+
+        def _show(v):
+            if isinstance(v, (list, tuple)):
+                return repr([list(a) if isinstance(a, (list, tuple)) else a for a in v])
+            return repr(v)
+
+        def pair(key, v, what):
+            if isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != 2 or not all(map(is_num, v)):
+                raise ValueError(f"excitation.{key}={_show(v)}: must be {what}")
+            return [float(a) for a in v]
+
+        for key, low in (("n_patterns", 2), ("n_sequences", 1), ("small_hold", 1), ("batch", 1),
+                         ("max_trials", 1)):
+            v = getattr(self, key)
+            if not (is_int(v) and v >= low):
+                raise ValueError(f"excitation.{key}={v!r}: must be an integer >= {low}")
+        lo, hi = pair("level_range", self.level_range, "[lo, hi] m/s, two finite numbers with lo < hi")
+        if not lo < hi:
+            raise ValueError(f"excitation.level_range={_show(self.level_range)}: must be [lo, hi] with lo < hi")
+        h = self.hold
+        if (isinstance(h, (str, bytes)) or not hasattr(h, "__len__") or len(h) != 2 or not all(map(is_int, h))
+                or not 1 <= h[0] <= h[1]):
+            raise ValueError(f"excitation.hold={_show(h)}: must be [min, max] samples, integers with "
+                             f"1 <= min <= max")
+        if not (is_num(self.small_amplitude) and self.small_amplitude >= 0):
+            raise ValueError(f"excitation.small_amplitude={self.small_amplitude!r}: must be a finite number >= 0")
+        q0 = self.q0
+        if isinstance(q0, (str, bytes)) or not hasattr(q0, "__len__") or len(q0) != 3 or not all(map(is_num, q0)):
+            raise ValueError(f"excitation.q0={_show(q0)}: must be three finite numbers [x, y, theta]")
         if self.box is not None:
-            blo, bhi = self.box
-            q0 = list(self.q0)
-            if not all(a < q < b for a, q, b in zip(blo, q0, bhi)):
-                raise ValueError(f"excitation.q0 {q0} must lie inside excitation.box {list(map(list, self.box))}")
+            b = self.box
+            if (isinstance(b, (str, bytes)) or not hasattr(b, "__len__") or len(b) != 2
+                    or not all(not isinstance(r, (str, bytes)) and hasattr(r, "__len__") and len(r) == 3
+                               and all(map(is_num, r)) for r in b)):
+                raise ValueError(f"excitation.box={_show(b)}: must be [[x_lo, y_lo, th_lo], [x_hi, y_hi, th_hi]] "
+                                 f"of finite numbers, or null")
+            blo, bhi = b
+            if not all(a < c for a, c in zip(blo, bhi)):
+                raise ValueError(f"excitation.box={_show(b)}: every lower bound must be below its upper bound")
+            if not all(a < q < c for a, q, c in zip(blo, q0, bhi)):
+                raise ValueError(f"excitation.box={_show(b)}: must contain excitation.q0={_show(q0)}")
 
     @property
     def u_range(self) -> tuple[float, float]:

@@ -92,13 +92,35 @@ class Trajectory:
     name: ClassVar[str] = "base"
 
     def __post_init__(self):
-        if not (math.isfinite(self.period) and self.period > 0):
-            raise ValueError(f"trajectory.period must be a positive finite number, got {self.period!r}")
-        if self.difference not in ("forward", "backward"):
+        from dataclasses import fields
+
+        # types first, for every subclass: a number where the default is a number, a list
+        # where it is a list (so the checks below raise ValueError naming the key, never
+        # a TypeError from arithmetic on a string)
+        for f in fields(self):
+            v, d = getattr(self, f.name), f.default
+            if f.name == "period" or (v is None and (d is None or f.name == "q0")):
+                continue  # period: checked below; q0 = null: start on the reference
+            if isinstance(d, (int, float)) and not isinstance(d, bool):
+                # sizes in m, speeds in m/s, angles in rad: beyond 1e9 the samples overflow
+                # (abs(v) <= 1e9 first: math.isfinite overflows on a huge int)
+                if not (isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= 1e9
+                        and math.isfinite(v)):
+                    raise ValueError(f"trajectory.{f.name} must be a finite number (|value| <= 1e9), got {v!r}")
+            elif isinstance(d, (tuple, list)) or f.name == "q0":
+                if isinstance(v, (str, bytes)) or not (hasattr(v, "__len__") and hasattr(v, "__iter__")):
+                    raise ValueError(f"trajectory.{f.name} must be a list, got {v!r}")
+        p = self.period
+        if not (isinstance(p, (int, float)) and not isinstance(p, bool) and 0 < p <= 1e9 and math.isfinite(p)):
+            raise ValueError(f"trajectory.period must be a positive finite number of seconds (<= 1e9), "
+                             f"got {self.period!r}")
+        if not (isinstance(self.difference, str) and self.difference in ("forward", "backward")):
             raise ValueError(f"trajectory.difference must be 'forward' or 'backward', got {self.difference!r}")
         if self.q0 is not None:
-            q0 = list(self.q0)
-            if len(q0) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in q0):
+            q0 = self.q0
+            if (isinstance(q0, (str, bytes)) or not hasattr(q0, "__len__") or len(q0) != 3
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                               for v in q0)):
                 raise ValueError(f"trajectory.q0 must be three finite numbers [x, y, theta], got {self.q0!r}")
 
     def position(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -148,6 +170,12 @@ class Lemniscate(Trajectory):
     centre: Sequence[float] = (0.75, 0.0)
     q0: Sequence[float] | None = (0.75, -0.1, math.pi / 2)
 
+    def __post_init__(self):
+        super().__post_init__()
+        _positive("amplitude_x", self.amplitude_x)
+        _positive("amplitude_y", self.amplitude_y)
+        _finite_pair("centre", self.centre)
+
     def position(self, t):
         w = 2.0 * math.pi / self.period
         return (self.centre[0] + self.amplitude_x * np.sin(w * t),
@@ -181,8 +209,11 @@ class Circle(Trajectory):
         super().__post_init__()
         _positive("radius", self.radius)
         _finite_pair("centre", self.centre)
-        if self.direction not in (1, -1):
+        if isinstance(self.direction, bool) or self.direction not in (1, -1):
             raise ValueError(f"trajectory.direction must be 1 or -1, got {self.direction!r}")
+        if not (isinstance(self.phase, (int, float)) and not isinstance(self.phase, bool)
+                and math.isfinite(self.phase)):
+            raise ValueError(f"trajectory.phase must be a finite number (rad), got {self.phase!r}")
 
     def position(self, t):
         a = self.phase + self.direction * 2.0 * math.pi * t / self.period
@@ -248,8 +279,9 @@ class Line(Trajectory):
         super().__post_init__()
         _positive("speed", self.speed)
         _finite_pair("start", self.start)
-        if not math.isfinite(self.heading):
-            raise ValueError(f"trajectory.heading must be finite, got {self.heading!r}")
+        h = self.heading
+        if not (isinstance(h, (int, float)) and not isinstance(h, bool) and math.isfinite(h)):
+            raise ValueError(f"trajectory.heading must be a finite number (rad), got {self.heading!r}")
 
     def position(self, t):
         return (self.start[0] + self.speed * t * math.cos(self.heading),
@@ -316,16 +348,22 @@ class Waypoints(Trajectory):
     period: float | None = None
 
     def __post_init__(self):
-        pts = [list(p) for p in self.points]
-        if len(pts) < 2:
-            raise ValueError(f"trajectory.points needs at least two points, got {len(pts)}")
-        for p in pts:
-            if len(p) != 2 or not all(isinstance(a, (int, float)) and math.isfinite(a) for a in p):
+        seq = lambda v: not isinstance(v, (str, bytes)) and hasattr(v, "__len__") and hasattr(v, "__iter__")
+        if not seq(self.points):
+            raise ValueError(f"trajectory.points must be a list of [x, y] pairs, got {self.points!r}")
+        if len(self.points) < 2:
+            raise ValueError(f"trajectory.points needs at least two points, got {len(self.points)}")
+        for p in self.points:
+            if not seq(p) or len(p) != 2 or not all(isinstance(a, (int, float)) and not isinstance(a, bool)
+                                                    and math.isfinite(a) for a in p):
                 raise ValueError(f"trajectory.points must be [x, y] pairs of finite numbers, got {p!r}")
+        pts = [list(p) for p in self.points]
         arr = np.asarray(pts, dtype=np.float64)
         if (np.hypot(*np.diff(arr, axis=0).T) < 1e-9).any():
             raise ValueError("trajectory.points has repeated consecutive points")
         _positive("speed", self.speed)
+        if self.period is not None:
+            _positive("period", self.period)
         s_tab, xy_tab = self._table()
         if self.period is None:
             object.__setattr__(self, "period", float(s_tab[-1] / self.speed))
@@ -399,11 +437,33 @@ class Mixed(Trajectory):
 
     def __post_init__(self):
         super().__post_init__()
-        for k in list(self.kinds) + [self.first]:
-            if k not in TRAJECTORIES or k == "mixed":
-                raise ValueError(f"trajectory.kinds: unknown trajectory {k!r}; known: {', '.join(names())}")
-        if int(self.n) < 1 or int(self.steps) < 1:
-            raise ValueError("trajectory.n and trajectory.steps must be >= 1")
+        known = ", ".join(n for n in names() if n != "mixed")
+        if isinstance(self.kinds, (str, bytes)) or not hasattr(self.kinds, "__iter__") or not list(self.kinds):
+            raise ValueError(f"trajectory.kinds must be a non-empty list of trajectory names ({known}), "
+                             f"got {self.kinds!r}")
+        for k in self.kinds:
+            if not isinstance(k, str) or k not in TRAJECTORIES or k == "mixed":
+                raise ValueError(f"trajectory.kinds: unknown trajectory {k!r}; known: {known}")
+        if not isinstance(self.first, str) or self.first not in TRAJECTORIES or self.first == "mixed":
+            raise ValueError(f"trajectory.first: unknown trajectory {self.first!r}; known: {known}")
+
+        def real(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        for key in ("n", "steps", "seed"):
+            v = getattr(self, key)
+            low = 0 if key == "seed" else 1
+            if not (real(v) and float(v).is_integer() and low <= v < 2 ** 31):
+                raise ValueError(f"trajectory.{key} must be an integer >= {low}, got {v!r}")
+        for key, top in (("period_range", 1e9), ("scale_range", 1e3)):
+            v = getattr(self, key)
+            if (isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != 2
+                    or not all(real(a) and 0 < a <= top for a in v) or v[0] > v[1]):
+                raise ValueError(f"trajectory.{key} must be [lo, hi] with 0 < lo <= hi <= {top:g}, got {v!r}")
+        v = self.start_noise
+        if (isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != 3
+                or not all(real(a) and a >= 0 for a in v)):
+            raise ValueError(f"trajectory.start_noise must be three non-negative numbers (m, m, rad), got {v!r}")
 
     def _draw(self, rng: np.random.Generator, kind: str) -> Trajectory:
         cls = TRAJECTORIES[kind]
