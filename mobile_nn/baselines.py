@@ -7,7 +7,7 @@
 
 Neither needs training. ``python -m mobile_nn.baselines`` runs both (and a feedforward-only
 controller) on the paper's lemniscate and prints the numbers quoted in
-``docs/sections/baselines.md``.
+the README (Baselines and comparison).
 """
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ Layout of the run dir::
 
 Resume (``resume=<run dir>``) reloads finished members and continues an interrupted one
 from its stage checkpoints. The members run one after another (see
-docs/sections/population.md for why the stages are not batched across members).
+the README (Populations of seeds) for why the stages are not batched across members).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Hardening (docs/sections/hardening.md): the divergence guard, crash-safe checkpoints and
+"""Hardening (README: Hardening): the divergence guard, crash-safe checkpoints and
 resume after SIGKILL, determinism, safe (weights-only) loading, and output dirs that never
 clobber each other.
 
