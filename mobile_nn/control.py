@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 from .errors import Diverged
 from .identification import StageResult, pose_sq_error
 from .models.base import Controller, Predictor, script
-from .optim import StageConfig, lr_at, make_optimizer
+from .optim import StageConfig, check_finite, lr_at, make_optimizer
 from .robot import Unicycle, robot_frame_error
 from .trajectories import Reference
 
@@ -223,7 +223,7 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
                 q_m = q_first
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                _check(loss, params, stage, ep)
+                check_finite(loss, params, stage, ep)
                 opt.step()
                 model_sq += float(pose_sq_error(qr1[..., idx, :], q_m.detach()).sum())
             model_mse = model_sq / (n * max(1, ro.q[..., 0, 0].numel()))
@@ -270,7 +270,7 @@ def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, 
         loss = model_loss(qr1[..., k, :], q_m, frame).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        _check(loss, params, stage, ep)
+        check_finite(loss, params, stage, ep)
         opt.step()
         u = u.detach()
         with torch.no_grad():
@@ -281,14 +281,6 @@ def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, 
     return sq / n, msq / n
 
 
-def _check(loss, params, stage, ep):
-    # one reduction and one host sync for the loss and every gradient
-    grads = [p.grad.reshape(-1) for p in params if p.grad is not None]
-    if bool(torch.isfinite(torch.cat([loss.detach().reshape(1)] + grads)).all()):
-        return
-    if not torch.isfinite(loss):
-        raise Diverged(stage, ep, f"non-finite loss {loss.item()}")
-    raise Diverged(stage, ep, "non-finite gradient")
 
 
 @script

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from .errors import Diverged
 from .models.base import Predictor
-from .optim import StageConfig, lr_at, make_optimizer
+from .optim import StageConfig, check_finite, lr_at, make_optimizer
 from .robot import wrap_angle
 from .signals import ExcitationData
 
@@ -112,7 +112,7 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                     q_hat, _ = predictor.step(data.u, q_in, tuple(state))
                     loss = _scaled_loss(predictor, q_target, q_hat).mean()
                     loss.backward()
-                    _check_finite(loss, params, stage, ep)
+                    check_finite(loss, params, stage, ep)
                     return loss
                 opt.step(closure)
                 chunks = ()
@@ -124,7 +124,7 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                 loss = _scaled_loss(predictor, q_target[..., idx, :], q_hat).mean()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                _check_finite(loss, params, stage, ep)
+                check_finite(loss, params, stage, ep)
                 opt.step()
         else:
             # online MSE accumulated while the weights moved: the snapshot is the end-of-epoch one
@@ -169,7 +169,7 @@ def _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep) -> flo
             loss = _scaled_loss(predictor, q[k + 1], q_hat)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            _check_finite(loss, params, stage, ep)
+            check_finite(loss, params, stage, ep)
             opt.step()
             with torch.no_grad():
                 sq += float(pose_sq_error(q[k + 1], q_hat))
@@ -182,13 +182,3 @@ def _plain_sgd(opt) -> bool:
     g = opt.param_groups
     return len(g) == 1 and not g[0].get("momentum") and not g[0].get("weight_decay") \
         and not g[0].get("nesterov") and not g[0].get("maximize")
-
-
-def _check_finite(loss, params, stage, ep):
-    # one reduction and one host sync for the loss and every gradient
-    grads = [p.grad.reshape(-1) for p in params if p.grad is not None]
-    if bool(torch.isfinite(torch.cat([loss.detach().reshape(1)] + grads)).all()):
-        return
-    if not torch.isfinite(loss):
-        raise Diverged(stage, ep, f"non-finite loss {loss.item()}")
-    raise Diverged(stage, ep, "non-finite gradient")

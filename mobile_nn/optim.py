@@ -6,7 +6,9 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["StageConfig", "make_optimizer", "lr_at"]
+from .errors import Diverged
+
+__all__ = ["StageConfig", "make_optimizer", "lr_at", "check_finite"]
 
 OPTIMIZERS = ("adam", "sgd", "lbfgs")
 SCHEDULES = ("constant", "cosine")
@@ -89,3 +91,14 @@ def lr_at(cfg: StageConfig, epoch: int) -> float:
         return cfg.lr
     f = cfg.lr_final
     return cfg.lr * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * epoch / (cfg.epochs - 1))))
+
+
+def check_finite(loss, params, stage, ep):
+    """Raise Diverged unless the loss and every gradient are finite."""
+    # one reduction and one host sync for the loss and every gradient
+    grads = [p.grad.reshape(-1) for p in params if p.grad is not None]
+    if bool(torch.isfinite(torch.cat([loss.detach().reshape(1)] + grads)).all()):
+        return
+    if not torch.isfinite(loss):
+        raise Diverged(stage, ep, f"non-finite loss {loss.item()}")
+    raise Diverged(stage, ep, "non-finite gradient")

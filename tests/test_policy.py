@@ -299,7 +299,7 @@ def test_bad_arguments(policy_run):
 
 # ---------------------------------------------------------------- the documented loop
 def _doc_block(title: str) -> str:
-    text = (REPO / "docs" / "sections" / "robot_and_gym.md").read_text()
+    text = (REPO / "README.md").read_text()
     section = text.split(f"## {title}", 1)[1]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
@@ -325,7 +325,7 @@ def test_documented_10hz_loop_runs(policy_run, monkeypatch):
         robot["q"] = plant.step(robot["q"], torch.tensor([vr, vl], dtype=torch.float64))
         clock["now"] += 0.002  # the command takes a little time
 
-    exec(compile(code, "robot_and_gym.md", "exec"),
+    exec(compile(code, "README.md", "exec"),
          {"read_pose": read_pose, "send_wheel_speeds": send_wheel_speeds, "__name__": "doc"})
     assert len(robot["sent"]) > 100
     assert robot["sent"][-1] == (0.0, 0.0)

@@ -54,6 +54,21 @@ def uniform_(shape, gen: torch.Generator, scale: float, dtype) -> nn.Parameter:
     return nn.Parameter((2.0 * torch.rand(shape, generator=gen, dtype=dtype) - 1.0) * scale)
 
 
+def register_scaling(module: nn.Module, scaling: Scaling, dtype, *names: str) -> None:
+    """Store the scaling constants as buffers (saved with the weights, moved with .to())."""
+    values = {"u_centre": scaling.u_centre, "u_scale": scaling.u_scale, "d_scale": list(scaling.d_scale),
+              "q_centre": list(scaling.q_centre), "q_scale": list(scaling.q_scale)}
+    for k in names or values:
+        module.register_buffer(k, torch.tensor(values[k], dtype=dtype))
+
+
+def check_predictor_args(hidden, features: str, allowed) -> None:
+    if int(hidden) < 1:
+        raise ValueError(f"predictor.hidden must be >= 1, got {hidden!r}")
+    if features not in allowed:
+        raise ValueError(f"predictor.features must be one of {list(allowed)}, got {features!r}")
+
+
 class Predictor(nn.Module, abc.ABC):
     """A one-step model q_m(k+1) = P(u(k), q_in(k), state(k)) of the robot.
 

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from ..scaling import Scaling
-from .base import Predictor, State, get_activation, script, uniform_
+from .base import Predictor, State, get_activation, register_scaling, script, uniform_
 
 __all__ = ["ModifiedElman", "pose_features"]
 
@@ -90,11 +90,7 @@ class ModifiedElman(Predictor):
             beta = torch.minimum(beta, context_gain_max * (1.0 - alpha))
         self.register_buffer("alpha", alpha)
         self.register_buffer("beta", beta)
-        self.register_buffer("u_centre", torch.tensor(scaling.u_centre, dtype=dtype))
-        self.register_buffer("u_scale", torch.tensor(scaling.u_scale, dtype=dtype))
-        self.register_buffer("d_scale", torch.tensor(list(scaling.d_scale), dtype=dtype))
-        self.register_buffer("q_centre", torch.tensor(list(scaling.q_centre), dtype=dtype))
-        self.register_buffer("q_scale", torch.tensor(list(scaling.q_scale), dtype=dtype))
+        register_scaling(self, scaling, dtype)
 
     @property
     def n_inputs(self) -> int:

@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from ..scaling import Scaling
-from .base import Predictor
+from .base import Predictor, check_predictor_args, register_scaling
 from .elman import FEATURES, pose_features
 
 __all__ = ["GRUPredictor"]
@@ -24,10 +24,7 @@ class GRUPredictor(Predictor):
                  generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
                  name: str = "gru"):
         super().__init__()
-        if int(hidden) < 1:
-            raise ValueError(f"predictor.hidden must be >= 1, got {hidden!r}")
-        if features not in FEATURES:
-            raise ValueError(f"predictor.features must be one of {list(FEATURES)}, got {features!r}")
+        check_predictor_args(hidden, features, FEATURES)
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         self.scaling, self.hidden, self.features_kind, self.name = scaling, int(hidden), features, name
         n_in = 2 + FEATURES[features]
@@ -36,9 +33,7 @@ class GRUPredictor(Predictor):
         with torch.no_grad():
             for p in self.parameters():
                 p.copy_((2 * torch.rand(p.shape, generator=gen, dtype=dtype) - 1) * init_scale)
-        for k, v in (("u_centre", scaling.u_centre), ("u_scale", scaling.u_scale), ("d_scale", list(scaling.d_scale)),
-                     ("q_centre", list(scaling.q_centre)), ("q_scale", list(scaling.q_scale))):
-            self.register_buffer(k, torch.tensor(v, dtype=dtype))
+        register_scaling(self, scaling, dtype)
 
     def initial_state(self, batch_shape):
         return (self.out.weight.new_zeros(tuple(batch_shape) + (self.hidden,)),)

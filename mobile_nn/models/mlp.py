@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 
 from ..scaling import Scaling
-from .base import Controller, get_activation, uniform_
+from .base import Controller, get_activation, register_scaling, uniform_
 from .elman import pose_features
 
 __all__ = ["MLPController", "INPUTS"]
@@ -55,12 +55,9 @@ class MLPController(Controller):
         self.Vb = uniform_((H,), gen, init_scale, dtype)
         self.W = uniform_((2, H), gen, init_scale, dtype)
         self.Wb = uniform_((2,), gen, init_scale, dtype)
-        self.register_buffer("u_centre", torch.tensor(scaling.u_centre, dtype=dtype))
-        self.register_buffer("u_scale", torch.tensor(scaling.u_scale, dtype=dtype))
-        self.register_buffer("d_scale", torch.tensor(list(scaling.d_scale), dtype=dtype))
+        register_scaling(self, scaling, dtype, "u_centre", "u_scale", "d_scale")
         self.register_buffer("d_scale2", torch.tensor(list(scaling.d_scale) * 2, dtype=dtype))
-        self.register_buffer("q_centre", torch.tensor(list(scaling.q_centre), dtype=dtype))
-        self.register_buffer("q_scale", torch.tensor(list(scaling.q_scale), dtype=dtype))
+        register_scaling(self, scaling, dtype, "q_centre", "q_scale")
 
     def features(self, q, q_ref1, q_ref2, u_prev):
         un = (u_prev - self.u_centre) / self.u_scale

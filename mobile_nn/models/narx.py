@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 
 from ..scaling import Scaling
-from .base import Predictor, get_activation, uniform_
+from .base import Predictor, check_predictor_args, get_activation, register_scaling, uniform_
 from .elman import FEATURES, pose_features
 
 __all__ = ["NARXPredictor"]
@@ -23,10 +23,7 @@ class NARXPredictor(Predictor):
                  init_scale: float = 0.5, generator: torch.Generator | None = None,
                  dtype: torch.dtype = torch.float64, name: str = "narx"):
         super().__init__()
-        if int(hidden) < 1:
-            raise ValueError(f"predictor.hidden must be >= 1, got {hidden!r}")
-        if features not in FEATURES:
-            raise ValueError(f"predictor.features must be one of {list(FEATURES)}, got {features!r}")
+        check_predictor_args(hidden, features, FEATURES)
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         self.scaling, self.hidden, self.features_kind, self.name = scaling, int(hidden), features, name
         self.act_name, self.act = activation, get_activation(activation)
@@ -35,9 +32,7 @@ class NARXPredictor(Predictor):
         self.Vb = uniform_((self.hidden,), gen, init_scale, dtype)
         self.W = uniform_((3, self.hidden), gen, init_scale, dtype)
         self.Wb = uniform_((3,), gen, init_scale, dtype)
-        for k, v in (("u_centre", scaling.u_centre), ("u_scale", scaling.u_scale), ("d_scale", list(scaling.d_scale)),
-                     ("q_centre", list(scaling.q_centre)), ("q_scale", list(scaling.q_scale))):
-            self.register_buffer(k, torch.tensor(v, dtype=dtype))
+        register_scaling(self, scaling, dtype)
 
     def initial_state(self, batch_shape):
         # before k = 0 the robot was at rest (u = 0) where it is now (marked by NaN-free zeros
