@@ -19,7 +19,7 @@ demo: $(STAMP)
 	$(PY) scripts/train.py
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 tests
 
 paper: $(STAMP)
 	$(PY) scripts/train.py experiment=paper
