@@ -210,7 +210,45 @@ class _Tracking:
         return out
 
 
-class UnicycleTrackingEnv(gym.Env):
+class _CoreView:
+    """Read-only views of the shared tracking core, common to the single and vector envs."""
+
+    _core: "_Tracking"
+
+    @property
+    def reference(self):
+        return self._core.ref
+
+    @property
+    def trajectory(self):
+        return self._core.trajectory
+
+    @property
+    def scenario(self) -> Scenario:
+        return self._core.scenario
+
+    @property
+    def true_plant(self) -> Unicycle:
+        return self._core.true_plant
+
+    @property
+    def n_steps(self) -> int:
+        return self._core.n_steps
+
+    @property
+    def Ts(self) -> float:
+        return self._core.robot.Ts
+
+    @property
+    def L(self) -> float:
+        return self._core.robot.L
+
+    @property
+    def v_max(self) -> float:
+        return self._core.v_max
+
+
+class UnicycleTrackingEnv(_CoreView, gym.Env):
     """One robot tracking a reference trajectory under a scenario (see the module docstring).
 
     Args:
@@ -269,38 +307,6 @@ class UnicycleTrackingEnv(gym.Env):
     def k(self) -> int:
         return int(self._k[0])
 
-    @property
-    def reference(self):
-        return self._core.ref
-
-    @property
-    def trajectory(self):
-        return self._core.trajectory
-
-    @property
-    def scenario(self) -> Scenario:
-        return self._core.scenario
-
-    @property
-    def true_plant(self) -> Unicycle:
-        return self._core.true_plant
-
-    @property
-    def n_steps(self) -> int:
-        return self._core.n_steps
-
-    @property
-    def Ts(self) -> float:
-        return self._core.robot.Ts
-
-    @property
-    def L(self) -> float:
-        return self._core.robot.L
-
-    @property
-    def v_max(self) -> float:
-        return self._core.v_max
-
     def _info(self, u_cmd=None, u=None) -> dict:
         i = self._core.info(self._q, self._q_meas, self._k, u_cmd, u)
         out = {"k": int(i["k"][0]), "t": float(i["t"][0])}
@@ -329,7 +335,7 @@ class UnicycleTrackingEnv(gym.Env):
                 self._info(u_cmd, u))
 
 
-class UnicycleTrackingVecEnv(VectorEnv):
+class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
     """``num_envs`` robots on the same reference and scenario, stepped together.
 
     Same arguments, observation, action and reward as :class:`UnicycleTrackingEnv`, with a
@@ -385,38 +391,6 @@ class UnicycleTrackingVecEnv(VectorEnv):
     @property
     def k(self) -> torch.Tensor:
         return self._k
-
-    @property
-    def reference(self):
-        return self._core.ref
-
-    @property
-    def trajectory(self):
-        return self._core.trajectory
-
-    @property
-    def scenario(self) -> Scenario:
-        return self._core.scenario
-
-    @property
-    def true_plant(self) -> Unicycle:
-        return self._core.true_plant
-
-    @property
-    def n_steps(self) -> int:
-        return self._core.n_steps
-
-    @property
-    def Ts(self) -> float:
-        return self._core.robot.Ts
-
-    @property
-    def L(self) -> float:
-        return self._core.robot.L
-
-    @property
-    def v_max(self) -> float:
-        return self._core.v_max
 
     def _seed(self, seed) -> None:
         n = self.num_envs
