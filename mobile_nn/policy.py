@@ -26,13 +26,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from .checkpoint import atomic_write_bytes, load_checkpoint, load_into
+from .checkpoint import atomic_write_bytes, load_checkpoint
 from .errors import CheckpointError
+from .models import from_checkpoint
 from .models.base import Controller, Predictor
-from .models.elman import ModifiedElman
-from .models.mlp import MLPController
 from .robot import Unicycle
-from .scaling import Scaling
 from .tracking import NeuralTracker
 from .trajectories import TRAJECTORIES, Reference, Trajectory
 from . import trajectories as _trajectories
@@ -48,67 +46,28 @@ PREDICTOR_INPUT_NAMES = ("u", "q_in", "hco", "h")
 PREDICTOR_OUTPUT_NAMES = ("q_next", "hco_next", "h_next")
 #: bumped when the layout of exported files changes
 EXPORT_VERSION = 1
-_SCALING_KEYS = ("u_centre", "u_scale", "q_centre", "q_scale", "d_scale")
 
 
 # ---------------------------------------------------------------------------- building
-def _meta(payload: dict, path: Path, key: str, kind: str):
-    md = payload.get("metadata") or {}
-    if key not in md:
-        raise CheckpointError(f"{path}: metadata has no {key!r} (a {kind} checkpoint from another version?)")
-    return md[key]
-
-
-def _scaling(payload: dict, path: Path) -> Scaling:
-    sc = _meta(payload, path, "scaling", "mobile-nn")
-    if not isinstance(sc, dict) or any(k not in sc for k in _SCALING_KEYS):
-        raise CheckpointError(f"{path}: metadata 'scaling' must hold {', '.join(_SCALING_KEYS)}")
-    return Scaling(**{k: sc[k] for k in _SCALING_KEYS})
-
-
-def _dtype(payload: dict, path: Path, key: str) -> torch.dtype:
-    t = payload["state_dict"].get(key)
-    if not isinstance(t, torch.Tensor) or not t.is_floating_point():
-        raise CheckpointError(f"{path} does not fit the model: no floating-point tensor {key!r}")
-    return t.dtype
-
-
-def _build(cls, path: Path, payload: dict, **kw):
-    try:
-        model = cls(**kw)
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: metadata does not describe a usable model ({e})") from None
-    load_into(model, payload, path)
+def _rebuild(payload: dict, path: Path, role: str, supported: str):
+    """A model rebuilt by :func:`mobile_nn.models.from_checkpoint`, restricted to the kind
+    the step API and the exporters know (they use the Elman context state directly)."""
+    kind = (payload.get("metadata") or {}).get("kind")
+    if kind != supported:
+        raise CheckpointError(f"{path}: {role} kind {kind!r} is not supported (known: {supported})")
+    model = from_checkpoint(payload, path)
     model.eval()
     return model
 
 
 def build_controller(payload: dict, path: str | Path = "controller.pt") -> Controller:
     """An :class:`MLPController` rebuilt from a loaded checkpoint (sizes from its metadata)."""
-    path = Path(path)
-    kind = _meta(payload, path, "kind", "controller")
-    if kind != "mlp":
-        raise CheckpointError(f"{path}: controller kind {kind!r} is not supported (known: mlp)")
-    md = payload["metadata"]
-    return _build(MLPController, path, payload, scaling=_scaling(payload, path),
-                  hidden=_meta(payload, path, "hidden", "controller"),
-                  inputs=_meta(payload, path, "inputs", "controller"),
-                  activation=md.get("activation", "bipolar"), dtype=_dtype(payload, path, "V"),
-                  name=md.get("name", "mlp"))
+    return _rebuild(payload, Path(path), "controller", "mlp")
 
 
 def build_predictor(payload: dict, path: str | Path = "predictor.pt") -> Predictor:
     """A :class:`ModifiedElman` rebuilt from a loaded checkpoint (alpha, beta come with the weights)."""
-    path = Path(path)
-    kind = _meta(payload, path, "kind", "predictor")
-    if kind != "elman":
-        raise CheckpointError(f"{path}: predictor kind {kind!r} is not supported (known: elman)")
-    md = payload["metadata"]
-    return _build(ModifiedElman, path, payload, scaling=_scaling(payload, path),
-                  hidden=_meta(payload, path, "hidden", "predictor"),
-                  activation=md.get("activation", "bipolar"), target=md.get("target", "increment"),
-                  features=md.get("features", "pose"), dtype=_dtype(payload, path, "VH"),
-                  name=md.get("name", "elman"))
+    return _rebuild(payload, Path(path), "predictor", "elman")
 
 
 def _read_config(run_dir: Path) -> dict:
