@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import torch
 
 from .errors import Diverged
+from .lbfgs import BatchedLBFGS
 
 __all__ = ["StageConfig", "make_optimizer", "lr_at", "check_finite"]
 
@@ -74,14 +75,18 @@ class StageConfig:
             raise ValueError(f"stop_at_mse must be a positive finite number or null, got {self.stop_at_mse!r}")
 
 
-def make_optimizer(params, cfg: StageConfig) -> torch.optim.Optimizer:
+def make_optimizer(params, cfg: StageConfig, batched: bool = False):
+    """The stage's optimiser. ``batched``: the parameters carry a leading member dimension
+    (a population); Adam and SGD are elementwise, so only L-BFGS needs to know."""
     if cfg.optimizer == "adam":
         # foreach: one multi-tensor kernel per Adam op instead of a Python loop over the
         # parameters (the same numbers, bit for bit)
         return torch.optim.Adam(params, lr=cfg.lr, foreach=True)
     if cfg.optimizer == "lbfgs":
-        return torch.optim.LBFGS(params, lr=cfg.lr, max_iter=cfg.updates_per_epoch, history_size=20,
-                                 line_search_fn="strong_wolfe")
+        # torch.optim.LBFGS's algorithm, re-written so that a population's members each get
+        # their own line search (mobile_nn/lbfgs.py); a single run takes the same code
+        return BatchedLBFGS(params, lr=cfg.lr, max_iter=cfg.updates_per_epoch, history_size=20,
+                            batched=batched)
     return torch.optim.SGD(params, lr=cfg.lr)
 
 

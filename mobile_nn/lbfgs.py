@@ -1,0 +1,320 @@
+"""L-BFGS with a strong-Wolfe line search over a batch of independent problems.
+
+The algorithm is torch.optim.LBFGS's (minFunc's): the same two-loop recursion, the same
+history rule (a pair is kept when y.s > 1e-10), the same first step, the same strong-Wolfe
+bracketing and zoom with cubic interpolation and the same termination tests. What differs
+is that the parameters may carry a leading *member* dimension P: every member is its own
+problem with its own history, step sizes and line search, and the members move in lockstep,
+so one closure call evaluates all of them at once (P independent models trained by one
+stacked forward/backward pass). A member's iterates do not depend on the others, or on P:
+all vector work is row-wise (``(a * b).sum(-1)``, never a dot over the batch), and the
+per-member line-search logic runs on Python floats.
+
+With ``batched=False`` the parameters have no member dimension and this is a plain
+single-problem L-BFGS (P = 1), which is what a single training run uses, so a population
+member and the single run with its seed take the same path.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import torch
+
+__all__ = ["BatchedLBFGS"]
+
+
+def _cubic_interpolate(x1, f1, g1, x2, f2, g2, bounds=None) -> float:
+    """Minimiser of the cubic through (x1, f1, g1), (x2, f2, g2), clamped to ``bounds``."""
+    if bounds is not None:
+        lo, hi = bounds
+    else:
+        lo, hi = (x1, x2) if x1 <= x2 else (x2, x1)
+    try:
+        d1 = g1 + g2 - 3 * (f1 - f2) / (x1 - x2)
+        d2_square = d1 ** 2 - g1 * g2
+        if d2_square >= 0:
+            d2 = math.sqrt(d2_square)
+            if x1 <= x2:
+                min_pos = x2 - (x2 - x1) * ((g2 + d2 - d1) / (g2 - g1 + 2 * d2))
+            else:
+                min_pos = x1 - (x1 - x2) * ((g1 + d2 - d1) / (g1 - g2 + 2 * d2))
+            if math.isfinite(min_pos):
+                return min(max(min_pos, lo), hi)
+    except (ZeroDivisionError, OverflowError):
+        pass  # a degenerate cubic (coincident points): bisect, as torch's nan path ends up doing
+    return (lo + hi) / 2.0
+
+
+def _strong_wolfe(t, f, gtd, d_norm, max_ls, c1=1e-4, c2=0.9, tolerance_change=1e-9):
+    """One member's line search as a generator: it yields each step size t to evaluate and
+    is sent back ``(f(t), g(t).d)``. Gradients are referred to by evaluation number (-1:
+    the start point), so no vectors are copied here. Returns (t, f, eval number of the
+    accepted point, evaluations used)."""
+    f_new, gtd_new = yield t
+    ev = 0
+    evals = 1
+    t_prev, f_prev, g_prev, gtd_prev = 0.0, f, -1, gtd
+    done = False
+    ls_iter = 0
+    bracket, bf, bg, bgtd = [], [], [], []
+    while ls_iter < max_ls:
+        if f_new > (f + c1 * t * gtd) or (ls_iter > 1 and f_new >= f_prev):
+            bracket, bf, bg, bgtd = [t_prev, t], [f_prev, f_new], [g_prev, ev], [gtd_prev, gtd_new]
+            break
+        if abs(gtd_new) <= -c2 * gtd:
+            bracket, bf, bg = [t], [f_new], [ev]
+            done = True
+            break
+        if gtd_new >= 0:
+            bracket, bf, bg, bgtd = [t_prev, t], [f_prev, f_new], [g_prev, ev], [gtd_prev, gtd_new]
+            break
+        # extrapolate
+        min_step = t + 0.01 * (t - t_prev)
+        max_step = t * 10
+        tmp = t
+        t = _cubic_interpolate(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, bounds=(min_step, max_step))
+        t_prev, f_prev, g_prev, gtd_prev = tmp, f_new, ev, gtd_new
+        f_new, gtd_new = yield t
+        ev += 1
+        evals += 1
+        ls_iter += 1
+    if ls_iter == max_ls:
+        bracket, bf, bg = [0.0, t], [f, f_new], [-1, ev]
+
+    # zoom: shrink the bracket until a point satisfies the strong Wolfe conditions
+    insuf_progress = False
+    low, high = (0, 1) if bf[0] <= bf[-1] else (1, 0)
+    while not done and ls_iter < max_ls:
+        if abs(bracket[1] - bracket[0]) * d_norm < tolerance_change:
+            break
+        t = _cubic_interpolate(bracket[0], bf[0], bgtd[0], bracket[1], bf[1], bgtd[1])
+        # keep away from the bracket's ends (minFunc's safeguard)
+        b_hi, b_lo = max(bracket), min(bracket)
+        eps = 0.1 * (b_hi - b_lo)
+        if min(b_hi - t, t - b_lo) < eps:
+            if insuf_progress or t >= b_hi or t <= b_lo:
+                t = b_hi - eps if abs(t - b_hi) < abs(t - b_lo) else b_lo + eps
+                insuf_progress = False
+            else:
+                insuf_progress = True
+        else:
+            insuf_progress = False
+        f_new, gtd_new = yield t
+        ev += 1
+        evals += 1
+        ls_iter += 1
+        if f_new > (f + c1 * t * gtd) or f_new >= bf[low]:
+            bracket[high], bf[high], bg[high], bgtd[high] = t, f_new, ev, gtd_new
+            low, high = (0, 1) if bf[0] <= bf[1] else (1, 0)
+        else:
+            if abs(gtd_new) <= -c2 * gtd:
+                done = True
+            elif gtd_new * (bracket[high] - bracket[low]) >= 0:
+                bracket[high], bf[high], bg[high], bgtd[high] = bracket[low], bf[low], bg[low], bgtd[low]
+            bracket[low], bf[low], bg[low], bgtd[low] = t, f_new, ev, gtd_new
+    return bracket[low], bf[low], bg[low], evals
+
+
+class BatchedLBFGS:
+    """L-BFGS (strong-Wolfe line search) for P independent problems at once.
+
+    Args:
+        params: tensors to optimise; with ``batched=True`` each has a leading member
+            dimension of the same size P.
+        lr: the first trial step of each line search (torch's ``lr``).
+        max_iter: iterations per :meth:`step`.
+        max_eval: function evaluations per :meth:`step` and member (default 1.25 max_iter).
+        tolerance_grad: a member stops when its largest gradient entry is at most this.
+        tolerance_change: ... or when its step or loss change is below this.
+        history_size: curvature pairs kept per member.
+        batched: whether the parameters carry the member dimension.
+
+    The closure must zero the gradients, compute the loss, backpropagate and return the
+    per-member losses, shape (P,) (a scalar when not batched); since members share no
+    parameters, backpropagating their sum gives each member its own gradient.
+    """
+
+    def __init__(self, params: Sequence[torch.Tensor], lr: float = 1.0, max_iter: int = 20,
+                 max_eval: int | None = None, tolerance_grad: float = 1e-7,
+                 tolerance_change: float = 1e-9, history_size: int = 20, batched: bool = False):
+        self.params = list(params)
+        if not self.params:
+            raise ValueError("BatchedLBFGS needs at least one parameter")
+        self.batched = bool(batched)
+        self.P = int(self.params[0].shape[0]) if self.batched else 1
+        if self.batched and any(p.dim() == 0 or p.shape[0] != self.P for p in self.params):
+            raise ValueError("every batched parameter needs the same leading member dimension")
+        self.n = sum(p[0].numel() if self.batched else p.numel() for p in self.params)
+        self.param_groups = [{"lr": float(lr), "max_iter": int(max_iter),
+                              "max_eval": int(max_eval) if max_eval is not None else int(max_iter) * 5 // 4,
+                              "tolerance_grad": float(tolerance_grad),
+                              "tolerance_change": float(tolerance_change),
+                              "history_size": int(history_size)}]
+        self.state: dict = {}
+
+    # ------------------------------------------------------------------ flat views
+    def _flat(self) -> torch.Tensor:
+        return torch.cat([p.detach().reshape(self.P, -1) for p in self.params], 1)
+
+    def _flat_grad(self) -> torch.Tensor:
+        return torch.cat([torch.zeros_like(p).reshape(self.P, -1) if p.grad is None else p.grad.reshape(self.P, -1)
+                          for p in self.params], 1)
+
+    @torch.no_grad()
+    def _set(self, X: torch.Tensor) -> None:
+        o = 0
+        for p in self.params:
+            k = p.numel() // self.P
+            p.copy_(X[:, o:o + k].reshape(p.shape))
+            o += k
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for p in self.params:
+            if set_to_none:
+                p.grad = None
+            elif p.grad is not None:
+                p.grad.zero_()
+
+    # ------------------------------------------------------------------ state
+    def _init_state(self, like: torch.Tensor) -> dict:
+        P, n, m = self.P, self.n, self.param_groups[0]["history_size"]
+        z = like.new_zeros
+        return {"n_iter": torch.zeros(P, dtype=torch.long), "func_evals": torch.zeros(P, dtype=torch.long),
+                "d": z((P, n)), "t": z(P), "S": z((P, m, n)), "Y": z((P, m, n)), "ro": z((P, m)),
+                "H_diag": like.new_ones(P), "prev_g": z((P, n)), "prev_loss": z(P)}
+
+    def state_dict(self) -> dict:
+        return {"state": {k: v.clone() for k, v in self.state.items()},
+                "param_groups": [dict(g) for g in self.param_groups]}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.state = {k: v.clone() for k, v in sd["state"].items()}
+        self.param_groups[0].update(sd["param_groups"][0])
+
+    # ------------------------------------------------------------------ step
+    @torch.no_grad()
+    def step(self, closure: Callable[[], torch.Tensor]) -> torch.Tensor:
+        """Up to ``max_iter`` L-BFGS iterations per member; returns the losses (P,) (a
+        scalar when not batched) at the start of the step, like torch's LBFGS."""
+        g = self.param_groups[0]
+        lr, max_iter, max_eval = float(g["lr"]), g["max_iter"], g["max_eval"]
+        tol_grad, tol_change = g["tolerance_grad"], g["tolerance_change"]
+        P = self.P
+
+        def evaluate():
+            with torch.enable_grad():
+                loss = closure()
+            return loss.detach().reshape(P).clone(), self._flat_grad().clone()
+
+        orig_f, G = evaluate()
+        f = orig_f.clone()
+        X = self._flat()
+        if not self.state:
+            self.state = self._init_state(X)
+        st = self.state
+        st["func_evals"] += 1
+        current_evals = [1] * P
+        active = (G.abs().amax(1) > tol_grad).tolist()
+        n_iter = 0
+        while n_iter < max_iter and any(active):
+            n_iter += 1
+            A = torch.tensor(active)
+            st["n_iter"] += A.long()
+            first = A & (st["n_iter"] == 1)
+            rest = A & (st["n_iter"] > 1)
+            d = st["d"]
+            if bool(rest.any()):
+                y = G - st["prev_g"]
+                s = d * st["t"][:, None]
+                ys = (y * s).sum(1)
+                upd = rest & (ys > 1e-10)
+                if bool(upd.any()):
+                    # newest pair at the end; the oldest drops out when the history is full
+                    u3 = upd[:, None, None]
+                    st["S"] = torch.where(u3, torch.cat((st["S"][:, 1:], s[:, None]), 1), st["S"])
+                    st["Y"] = torch.where(u3, torch.cat((st["Y"][:, 1:], y[:, None]), 1), st["Y"])
+                    st["ro"] = torch.where(upd[:, None], torch.cat((st["ro"][:, 1:], (1.0 / ys)[:, None]), 1),
+                                           st["ro"])
+                    st["H_diag"] = torch.where(upd, ys / (y * y).sum(1), st["H_diag"])
+                # two-loop recursion; empty history slots (ro = 0, zero vectors) change nothing
+                S, Y, ro = st["S"], st["Y"], st["ro"]
+                m = ro.shape[1]
+                al = [None] * m
+                q = -G
+                for i in range(m - 1, -1, -1):
+                    al[i] = (S[:, i] * q).sum(1) * ro[:, i]
+                    q = q - al[i][:, None] * Y[:, i]
+                r = q * st["H_diag"][:, None]
+                for i in range(m):
+                    be = (Y[:, i] * r).sum(1) * ro[:, i]
+                    r = r + S[:, i] * (al[i] - be)[:, None]
+                d = torch.where(rest[:, None], r, d)
+            if bool(first.any()):
+                d = torch.where(first[:, None], -G, d)
+            st["d"] = d
+            st["prev_g"] = torch.where(A[:, None], G, st["prev_g"])
+            st["prev_loss"] = torch.where(A, f, st["prev_loss"])
+            t0 = torch.where(first, torch.clamp(1.0 / G.abs().sum(1), max=1.0) * lr,
+                             torch.full_like(f, lr))
+            gtd = (G * d).sum(1)
+            flat = [a and gt > -tol_change for a, gt in zip(active, gtd.tolist())]
+            if any(flat):  # no descent left: stop, keeping t0 as the last step (torch does)
+                st["t"] = torch.where(torch.tensor(flat), t0, st["t"])
+            active = [a and not fl for a, fl in zip(active, flat)]
+            if not any(active):
+                break
+            # ---- line searches, all members' trial points evaluated together
+            x_init = X
+            d_norm = d.abs().amax(1).tolist()
+            f_l, gtd_l, t0_l = f.tolist(), gtd.tolist(), t0.tolist()
+            gens, req = {}, {}
+            for i in range(P):
+                if active[i]:
+                    gens[i] = _strong_wolfe(t0_l[i], f_l[i], gtd_l[i], d_norm[i], max_eval - current_evals[i],
+                                            tolerance_change=tol_change)
+                    req[i] = next(gens[i])
+            rounds_f, rounds_g, done = [], [], {}
+            while req:
+                tv = torch.zeros_like(f)
+                mask = torch.zeros(P, dtype=torch.bool)
+                for i, t in req.items():
+                    tv[i] = t
+                    mask[i] = True
+                self._set(torch.where(mask[:, None], x_init + tv[:, None] * d, x_init))
+                Fe, Ge = evaluate()
+                rounds_f.append(Fe)
+                rounds_g.append(Ge)
+                fe, ge = Fe.tolist(), (Ge * d).sum(1).tolist()
+                nxt = {}
+                for i in req:
+                    try:
+                        nxt[i] = gens[i].send((fe[i], ge[i]))
+                    except StopIteration as e:
+                        done[i] = e.value
+                req = nxt
+            # ---- take the accepted points
+            t_acc = st["t"].clone()
+            pick = torch.zeros(P, dtype=torch.long)  # 0: the start point, k: line-search round k
+            ls = torch.zeros(P, dtype=torch.bool)
+            for i, (t, _, ev, evals) in done.items():
+                t_acc[i] = t
+                pick[i] = ev + 1
+                ls[i] = True
+                current_evals[i] += evals
+                st["func_evals"][i] += evals
+            allF = torch.stack([f] + rounds_f)
+            allG = torch.stack([G] + rounds_g)
+            idx = torch.arange(P)
+            f = torch.where(ls, allF[pick, idx], f)
+            G = torch.where(ls[:, None], allG[pick, idx], G)
+            st["t"] = t_acc
+            X = torch.where(ls[:, None], x_init + t_acc[:, None] * d, x_init)
+            self._set(X)
+            # ---- termination, per member
+            opt_cond = (G.abs().amax(1) <= tol_grad).tolist()
+            small_step = ((d * t_acc[:, None]).abs().amax(1) <= tol_change).tolist()
+            small_change = ((f - st["prev_loss"]).abs() < tol_change).tolist()
+            active = [a and current_evals[i] < max_eval and not opt_cond[i] and not small_step[i]
+                      and not small_change[i] for i, a in enumerate(active)]
+        return orig_f if self.batched else orig_f.reshape(())
