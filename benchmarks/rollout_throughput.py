@@ -8,7 +8,9 @@ Sides, interleaved in one process (one warm-up each, then --repeats alternating 
   eager  the plain loop: ``controller(controller.features(...))``, ``predictor.step``,
          ``plant.step`` per step, float64 under torch.no_grad (the modules as they are)
   fast   :func:`mobile_nn.control.fast_closed_loop`: float32, inference_mode, the
-         scripted feature-major loop with the scalings folded into the weights
+         scripted feature-major loop on preallocated buffers, the scalings, reference
+         terms and layers folded into per-step weight matrices (~20 ops per step)
+--threads sets torch's intra-op threads for both sides (recorded as "threads").
 Models: the default config's predictor and controller at their seed-0 initial weights (the
 throughput does not depend on the weight values); the lemniscate reference; start poses
 spread around q(0). value = fast robot-steps/s; target >= 20e6.

@@ -284,45 +284,61 @@ def _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, opt, 
 
 
 @script
-def _fast_loop(q0: torch.Tensor, rq: torch.Tensor, rd: torch.Tensor, A: torch.Tensor, a: torch.Tensor,
-               B: torch.Tensor, b: torch.Tensor, P: torch.Tensor, PC: torch.Tensor, p: torch.Tensor,
-               alpha: torch.Tensor, beta: torch.Tensor, PW: torch.Tensor, pw: torch.Tensor,
-               Ts: float, L: float):
-    """Feature-major (rows = quantities, columns = robots) closed loop with every constant
-    folded into the weights; see :func:`fast_closed_loop`."""
+def _fast_loop(q0: torch.Tensor, rq: torch.Tensor, Ak: torch.Tensor, B4: torch.Tensor, PG: torch.Tensor,
+               QW: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor):
+    """Feature-major (rows = quantities, columns = robots) closed loop on preallocated
+    buffers, every step ~20 in-place/out= ops; see :func:`fast_closed_loop` for the
+    weights. q0 (3, R), rq (N, 3, 1); returns poses (N+1, 3, R), controls (N, 2, R),
+    predictions (N, 3, R)."""
     n = rq.shape[0]
-    Bn = q0.shape[1]
-    x, y, th = q0[0], q0[1], q0[2]
-    ur = torch.zeros_like(x)
-    ul = torch.zeros_like(x)
-    hco = torch.zeros((PC.shape[0], Bn), dtype=q0.dtype)
-    h = torch.zeros_like(hco)
-    qs = [q0]
-    us: list[torch.Tensor] = []
-    qm: list[torch.Tensor] = []
-    qcur = q0
+    R = q0.shape[1]
+    H = alpha.shape[0]
+    NH = Ak.shape[1]
+    dt_ = q0.dtype
+    # Z: the controller's inputs [c*dx, c*dy, s*dx, s*dy, dth, c, s, 1, ur, ul] + [Ts*v, Ts*w]
+    Z = torch.zeros((12, R), dtype=dt_)
+    Z[7].fill_(1.0)
+    # G: [hc (NH), 1, x, y, th, context (H), h (H)], so each layer is one mm on a row block
+    G = torch.zeros((NH + 4 + 2 * H, R), dtype=dt_)
+    G[NH].fill_(1.0)
+    G[NH + 1:NH + 4].copy_(q0)
+    D = torch.empty((2, R), dtype=dt_)
+    r = torch.empty((1, R), dtype=dt_)
+    qs = torch.empty((n + 1, 3, R), dtype=dt_)
+    us = torch.empty((n, 2, R), dtype=dt_)
+    qm = torch.empty((n, 3, R), dtype=dt_)
+    qs[0].copy_(q0)
+    prod, dth, cs, cos_, sin_ = Z[0:4].view(2, 2, R), Z[4:5], Z[5:7], Z[5:6], Z[6:7]
+    zc, uv, u, tv, tw = Z[0:10], Z[8:12], Z[8:10], Z[10:11], Z[11:12]
+    hc, gc, q = G[0:NH], G[0:NH + 1], G[NH + 1:NH + 4]
+    xy, th = G[NH + 1:NH + 3], G[NH + 3:NH + 4]
+    hco, h = G[NH + 4:NH + 4 + H], G[NH + 4 + H:NH + 4 + 2 * H]
+    gp, gq = G[0:NH + 4 + H], G[NH:NH + 4 + 2 * H]
     two_pi = 2.0 * 3.141592653589793
     inv_two_pi = 1.0 / two_pi
-    inv_L = 1.0 / L
     for k in range(n):
-        c, s = torch.cos(th), torch.sin(th)
-        dx, dy = rq[k, 0] - x, rq[k, 1] - y
-        dt = rq[k, 2] - th
-        dt = dt - two_pi * torch.round(dt * inv_two_pi)
-        z = torch.stack((c * dx + s * dy, c * dy - s * dx, dt,
-                         c * rd[k, 0] + s * rd[k, 1], c * rd[k, 1] - s * rd[k, 0], ur, ul), 0)
-        u = torch.addmm(b, B, torch.tanh(torch.addmm(a[:, k:k + 1], A, z)))
-        ur, ul = u[0], u[1]
+        rk = rq[k]
+        torch.sub(rk[0:2], xy, out=D)
+        torch.sub(rk[2:3], th, out=dth)
+        torch.mul(dth, inv_two_pi, out=r)
+        dth.add_(r.round_(), alpha=-two_pi)
+        torch.cos(th, out=cos_)
+        torch.sin(th, out=sin_)
+        # [c; s] x [dx, dy]: the body-frame error is linear in these four products
+        torch.mul(cs.unsqueeze(1), D.unsqueeze(0), out=prod)
+        torch.mm(Ak[k], zc, out=hc)
+        hc.tanh_()
+        torch.mm(B4, gc, out=uv)
+        us[k].copy_(u)
         # predictor (series-parallel: the measured pose is its input), then the plant
-        hco = hco * alpha + h * beta
-        h = torch.tanh(torch.addmm(torch.addmm(p, PC, hco), P, torch.cat((u, qcur), 0)))
-        qm.append(torch.addmm(pw, PW, h) + qcur)
-        v, w = (ur + ul) * 0.5, (ur - ul) * inv_L
-        x, y, th = x + Ts * (v * c), y + Ts * (v * s), th + Ts * w
-        qcur = torch.stack((x, y, th), 0)
-        qs.append(qcur)
-        us.append(u)
-    return torch.stack(qs, 0), torch.stack(us, 0), torch.stack(qm, 0)
+        hco.mul_(alpha).addcmul_(h, beta)
+        torch.mm(PG, gp, out=h)
+        h.tanh_()
+        torch.mm(QW, gq, out=qm[k])
+        xy.addcmul_(cs, tv)
+        th.add_(tw)
+        qs[k + 1].copy_(q)
+    return qs, us, qm
 
 
 @torch.inference_mode()
@@ -333,12 +349,15 @@ def fast_closed_loop(controller: Controller, predictor: Predictor | None, plant:
     (R, N, 2) and the predictor's one-step predictions (R, N, 3).
 
     Same maths as :func:`closed_loop` (+ ``predictor.step``), rearranged for speed:
-    feature-major tensors (rows = quantities, columns = robots), the input/output scalings
-    and the bipolar 1/2 folded into the weights, reference terms precomputed, the heading
+    feature-major tensors (rows = quantities, columns = robots) in preallocated buffers,
+    the input/output scalings and the bipolar 1/2 folded into the weights, the reference
+    terms folded into a per-step controller matrix (the body-frame errors are linear in
+    c*dx, c*dy, s*dx, s*dy and the reference increment's in c, s), the controller's output
+    layer folded into the predictor's input layer and the unicycle's (v, w), the heading
     wrap as a rounding, cos/sin shared by the controller and the plant, scripted and by
     default in float32; so it agrees with :func:`closed_loop` to float32 rounding, not bit
-    for bit. Needs an MLPController (error inputs, bipolar) and a ModifiedElman
-    (bipolar, pose features, increment target) or no predictor; q0 is (R, 3).
+    for bit (float64: ~1e-14). Needs an MLPController (error inputs, bipolar) and a
+    ModifiedElman (bipolar, pose features, increment target) or no predictor; q0 is (R, 3).
     """
     from .models.elman import ModifiedElman
 
@@ -350,23 +369,31 @@ def fast_closed_loop(controller: Controller, predictor: Predictor | None, plant:
         raise ValueError("fast_closed_loop needs one reference shared by all robots")
     f64 = torch.float64
     c = controller
-    # z = [ex, ey, eth, fx, fy, ur, ul] (the reference heading increment is a per-step bias)
+    # on z = [ex, ey, eth, fx, fy, ur, ul] (the reference heading increment is a per-step bias)
     V = c.V.to(f64)
     ds = c.d_scale2.to(f64)
     us_, uc = c.u_scale.to(f64).expand(2), c.u_centre.to(f64).expand(2)
-    cols = [0, 1, 2, 3, 4]
-    A = 0.5 * torch.cat((V[:, cols] / ds[cols], V[:, 6:] / us_), 1)
+    A = 0.5 * torch.cat((V[:, :5] / ds[:5], V[:, 6:] / us_), 1)
     dr = (qr2 - qr1).to(f64)
     a = 0.5 * (V[:, 5:6] * (dr[:, 2] / ds[5])[None, :] - c.Vb.to(f64)[:, None]
                - (V[:, 6:] @ (uc / us_))[:, None])
+    # per step on [c*dx, c*dy, s*dx, s*dy, eth, c, s, 1, ur, ul]: ex = c dx + s dy,
+    # ey = c dy - s dx, fx = c rx + s ry, fy = c ry - s rx
+    r0, r1 = dr[:, 0:1], dr[:, 1:2]
+    Ai = A.unbind(1)
+    Ak = torch.stack([t.expand(n, -1) for t in (
+        Ai[0], Ai[1], -Ai[1], Ai[0], Ai[2], Ai[3] * r0 + Ai[4] * r1, Ai[3] * r1 - Ai[4] * r0, a.mT, Ai[5], Ai[6])], -1)
     B = us_[:, None] * c.W.to(f64)
-    b = (uc - us_ * c.Wb.to(f64))[:, None]
+    b = uc - us_ * c.Wb.to(f64)
+    Ts, L = float(plant.Ts), float(plant.L)
+    # u = B hc + b, then (Ts v, Ts w) of the unicycle: [ur, ul, Ts v, Ts w] = B4 [hc; 1]
+    M = torch.tensor([[1.0, 0.0], [0.0, 1.0], [Ts / 2, Ts / 2], [Ts / L, -Ts / L]], dtype=f64)
+    B4 = torch.cat((M @ B, (M @ b)[:, None]), 1)
     if predictor is None:
         H = 1
-        P = torch.zeros(H, 5, dtype=f64)
-        PC, p, al, be = torch.zeros(H, H, dtype=f64), torch.zeros(H, 1, dtype=f64), torch.zeros(H, 1, dtype=f64), \
-            torch.zeros(H, 1, dtype=f64)
-        PW, pw = torch.zeros(3, H, dtype=f64), torch.zeros(3, 1, dtype=f64)
+        P, p, PC = torch.zeros(H, 5, dtype=f64), torch.zeros(H, dtype=f64), torch.zeros(H, H, dtype=f64)
+        al, be = torch.zeros(H, 1, dtype=f64), torch.zeros(H, 1, dtype=f64)
+        PW, pw = torch.zeros(3, H, dtype=f64), torch.zeros(3, dtype=f64)
     else:
         e = predictor
         if not (type(e) is ModifiedElman and e.act_name == "bipolar" and e.features_kind == "pose"
@@ -376,15 +403,18 @@ def fast_closed_loop(controller: Controller, predictor: Predictor | None, plant:
         scale_in = torch.cat((e.u_scale.to(f64).expand(2), e.q_scale.to(f64)))
         centre_in = torch.cat((e.u_centre.to(f64).expand(2), e.q_centre.to(f64)))
         P = 0.5 * VH / scale_in
-        p = 0.5 * (-(VH @ (centre_in / scale_in)) - e.Vb.to(f64))[:, None]
+        p = 0.5 * (-(VH @ (centre_in / scale_in)) - e.Vb.to(f64))
         PC = 0.5 * e.VC.to(f64)
+        H = PC.shape[0]
         al, be = e.alpha.to(f64)[:, None], e.beta.to(f64)[:, None]
         d = e.d_scale.to(f64)
-        PW, pw = d[:, None] * e.W.to(f64), (-d * e.Wb.to(f64))[:, None]
-    args = [t.to(dtype).contiguous() for t in (A, a, B, b, P, PC, p, al, be, PW, pw)]
+        PW, pw = d[:, None] * e.W.to(f64), -d * e.Wb.to(f64)
+    # predictor pre-activation on [hc, 1, q, context]; q_m = q + PW h + pw on [1, q, context, h]
+    PG = torch.cat((P[:, :2] @ B, (p + P[:, :2] @ b)[:, None], P[:, 2:5], PC), 1)
+    QW = torch.cat((pw[:, None], torch.eye(3, dtype=f64), torch.zeros(3, H, dtype=f64), PW), 1)
+    args = [t.to(dtype).contiguous() for t in (qr1.to(f64)[:, :, None], Ak, B4, PG, QW, al, be)]
     q0t = q0.reshape(-1, 3).to(dtype).mT.contiguous()
-    rd = dr[:, :2].to(dtype).contiguous()
-    qs, us, qm = _fast_loop(q0t, qr1.to(dtype).contiguous(), rd, *args, float(plant.Ts), float(plant.L))
+    qs, us, qm = _fast_loop(q0t, *args)
     return qs.permute(2, 0, 1), us.permute(2, 0, 1), qm.permute(2, 0, 1)
 
 
