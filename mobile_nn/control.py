@@ -57,13 +57,16 @@ def _mlp_unicycle_loop(q0: torch.Tensor, qr1: torch.Tensor, dr: torch.Tensor, V:
                        u_s: torch.Tensor, d_scale2: torch.Tensor, Ts: float, L: float):
     """The closed loop of MLPController (error inputs, bipolar) on the Unicycle, the same
     aten ops in the same order as the eager modules (so the same numbers, bit for bit),
-    without the Python interpreter between them."""
+    without the Python interpreter between them. V and W are (B, ., .): B = 1 for one
+    controller, B = P for P stacked ones (q0 then (P, R, 3)); see ``models.base.mm1``."""
     q = q0
     u_prev = torch.zeros(q0.shape[:-1] + [2], dtype=q0.dtype)
     qs = [q]
     us: list[torch.Tensor] = []
     ups: list[torch.Tensor] = []
     Vt, Wt = V.mT, W.mT
+    B = V.shape[0]
+    two_pi = 2.0 * math.pi
     for k in range(qr1.shape[-2]):
         # MLPController.features
         un = (u_prev - u_c) / u_s
@@ -73,12 +76,14 @@ def _mlp_unicycle_loop(q0: torch.Tensor, qr1: torch.Tensor, dr: torch.Tensor, V:
         d = torch.cat((d1, dr[..., k, :].expand_as(d1)), dim=-1)
         x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
         t1 = t[..., :1]
-        t = torch.cat((torch.atan2(torch.sin(t1), torch.cos(t1)), t[..., 1:]), dim=-1)
+        t = torch.cat((t1 - two_pi * torch.round(t1 / two_pi), t[..., 1:]), dim=-1)
         e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
         z = torch.cat((e / d_scale2, un), dim=-1)
         # MLPController.forward (bipolar = tanh(0.5 x))
-        hc = torch.tanh(0.5 * (z @ Vt - Vb))
-        u = u_c + u_s * (hc @ Wt - Wb)
+        zv = (z.reshape(B, -1, z.shape[-1]) @ Vt).reshape(z.shape[:-1] + [Vt.shape[-1]])
+        hc = torch.tanh(0.5 * (zv - Vb))
+        hw = (hc.reshape(B, -1, hc.shape[-1]) @ Wt).reshape(hc.shape[:-1] + [Wt.shape[-1]])
+        u = u_c + u_s * (hw - Wb)
         # Unicycle.step
         vr, vl = u[..., 0], u[..., 1]
         v, w = (vr + vl) / 2.0, (vr - vl) / L
@@ -99,7 +104,7 @@ def closed_loop(controller: Controller, plant: Unicycle, ref: Reference, q0: tor
     qr1, qr2 = _refs(ref, n)
     if _fusable(controller) and type(plant) is Unicycle and q0.dtype == controller.V.dtype:
         c = controller
-        q, u, up = _mlp_unicycle_loop(q0, qr1, qr2 - qr1, c.V, c.Vb, c.W, c.Wb, c.u_centre, c.u_scale,
+        q, u, up = _mlp_unicycle_loop(q0, qr1, qr2 - qr1, c.V[None], c.Vb, c.W[None], c.Wb, c.u_centre, c.u_scale,
                                       c.d_scale2, float(plant.Ts), float(plant.L))
         return Rollout(q, u, up)
     return _closed_loop_eager(controller, plant, qr1, qr2, q0, n)

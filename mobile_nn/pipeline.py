@@ -132,31 +132,10 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
         par = stage("parallel", predictor, lambda ck: train_predictor(
             predictor, data, stage_config(ident["parallel"]), parallel=True, stage="parallel",
             log=logger.scalar, progress=progress, checkpoint=ck))
-        metrics.update({
-            "predictor.series_parallel_mse": predictor_mse(predictor, data, parallel=False),
-            "predictor.parallel_mse": predictor_mse(predictor, data, parallel=True),
-            "predictor.validation_series_parallel_mse": predictor_mse(predictor, val, parallel=False),
-            "predictor.validation_parallel_mse": predictor_mse(predictor, val, parallel=True),
-            "predictor.n_patterns": data.n_patterns,
-            "predictor.excitation_trials": data.trials,
-        })
-        if hasattr(predictor, "context_gain"):
-            metrics["predictor.context_gain_max"] = float(predictor.context_gain().max())
+        metrics.update(predictor_metrics(predictor, data, val))
 
         # ---------------------------------------------------------------- controller
-        traj = parts.trajectory
-        controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
-        if hasattr(traj, "batch"):
-            # a random draw of references, one per training robot; evaluate on member 0
-            ref_train, q0_train, ref = traj.batch(robot.Ts, run_seed=int(cfg["seed"]), dtype=dtype)
-            q0 = q0_train[0]
-        else:
-            n_steps = int(round(float(ccfg.get("train_periods", 1)) * traj.period / robot.Ts))
-            lookahead = max(8, int(ccfg.get("horizon", 1)) + 2)
-            ref = ref_train = traj.reference(n_steps, robot.Ts, lookahead=lookahead, dtype=dtype)
-            q0 = torch.tensor(traj.start_pose(), dtype=dtype)
-            q0_train = _start_poses(q0, int(ccfg.get("train_robots", 1)), ccfg.get("start_noise", [0, 0, 0]),
-                                    g_ctrl)
+        controller, ref_train, q0_train, ref, q0 = controller_setup(parts, cfg, scaling, g_ctrl, dtype)
         before = {k: v.clone() for k, v in predictor.state_dict().items()}
         ctrl = stage("controller", controller, lambda ck: train_controller(
             controller, predictor, robot, ref_train, q0_train, stage_config(ccfg),
@@ -167,23 +146,12 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
 
         # ---------------------------------------------------------------- evaluation
         t = time.perf_counter()
-        ro = closed_loop(controller, robot, ref, q0)
-        q_m, _ = predictor.record_states(ro.u, ro.q)
-        metrics["controller.train_mse"] = float(pose_sq_error(ref.q[1:], q_m).mean())
-        metrics["controller.best_epoch"] = ctrl.best_epoch
-        metrics["controller.epochs"] = len(ctrl.history)
-        tm = tracking_metrics(ref.q, ro.q, ro.u, period_steps=ref.period_steps)
-        finite = tm.pop("finite", True)
-        metrics.update({f"tracking.{k}": v for k, v in tm.items()})
-        if not finite:
-            metrics["status"] = "diverged"
+        em, ro = evaluate_controller(controller, predictor, robot, ref, q0, ctrl)
+        metrics.update(em)
         timing["evaluation"] = time.perf_counter() - t
 
         # ---------------------------------------------------------------- outputs
-        save_checkpoint(out / "predictor.pt", predictor)
-        save_checkpoint(out / "controller.pt", controller)
-        save_npz(out / "rollout.npz", t=ref.t.numpy(), q=ro.q.numpy(), q_ref=ref.q.numpy(),
-                 u=ro.u.numpy(), u_cmd=ro.u.numpy(), q_measured=ro.q.numpy(), Ts=robot.Ts, L=robot.L)
+        save_outputs(out, predictor, controller, robot, ref, ro)
         if cfg.get("figures", True):
             t = time.perf_counter()
             _figures(out, logger, robot, data, predictor, sp, par, ctrl, ref, ro)
@@ -208,6 +176,63 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
         logger.close()
         write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def predictor_metrics(predictor: Predictor, data, val) -> dict:
+    """The identified predictor's ``predictor.*`` metrics on its training and validation data."""
+    m = {
+        "predictor.series_parallel_mse": predictor_mse(predictor, data, parallel=False),
+        "predictor.parallel_mse": predictor_mse(predictor, data, parallel=True),
+        "predictor.validation_series_parallel_mse": predictor_mse(predictor, val, parallel=False),
+        "predictor.validation_parallel_mse": predictor_mse(predictor, val, parallel=True),
+        "predictor.n_patterns": data.n_patterns,
+        "predictor.excitation_trials": data.trials,
+    }
+    if hasattr(predictor, "context_gain"):
+        m["predictor.context_gain_max"] = float(predictor.context_gain().max())
+    return m
+
+
+def controller_setup(parts: Parts, cfg: dict, scaling: Scaling, g_ctrl: torch.Generator, dtype):
+    """The controller at its initial weights and what it trains and is evaluated on:
+    (controller, training reference, training start poses, evaluation reference, q(0))."""
+    traj, robot, ccfg = parts.trajectory, parts.robot, cfg["controller"]
+    controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
+    if hasattr(traj, "batch"):
+        # a random draw of references, one per training robot; evaluate on member 0
+        ref_train, q0_train, ref = traj.batch(robot.Ts, run_seed=int(cfg["seed"]), dtype=dtype)
+        q0 = q0_train[0]
+    else:
+        n_steps = int(round(float(ccfg.get("train_periods", 1)) * traj.period / robot.Ts))
+        lookahead = max(8, int(ccfg.get("horizon", 1)) + 2)
+        ref = ref_train = traj.reference(n_steps, robot.Ts, lookahead=lookahead, dtype=dtype)
+        q0 = torch.tensor(traj.start_pose(), dtype=dtype)
+        q0_train = _start_poses(q0, int(ccfg.get("train_robots", 1)), ccfg.get("start_noise", [0, 0, 0]),
+                                g_ctrl)
+    return controller, ref_train, q0_train, ref, q0
+
+
+def evaluate_controller(controller: Controller, predictor: Predictor, robot: Unicycle, ref, q0, ctrl) -> tuple:
+    """The trained controller's closed loop from q(0): (``controller.*`` and ``tracking.*``
+    metrics, rollout); ``status`` is set to diverged when the rollout is not finite."""
+    ro = closed_loop(controller, robot, ref, q0)
+    q_m, _ = predictor.record_states(ro.u, ro.q)
+    m: dict = {"controller.train_mse": float(pose_sq_error(ref.q[1:], q_m).mean()),
+               "controller.best_epoch": ctrl.best_epoch, "controller.epochs": len(ctrl.history)}
+    tm = tracking_metrics(ref.q, ro.q, ro.u, period_steps=ref.period_steps)
+    finite = tm.pop("finite", True)
+    m.update({f"tracking.{k}": v for k, v in tm.items()})
+    if not finite:
+        m["status"] = "diverged"
+    return m, ro
+
+
+def save_outputs(out: Path, predictor, controller, robot: Unicycle, ref, ro) -> None:
+    """predictor.pt, controller.pt and rollout.npz, each written atomically."""
+    save_checkpoint(out / "predictor.pt", predictor)
+    save_checkpoint(out / "controller.pt", controller)
+    save_npz(out / "rollout.npz", t=ref.t.numpy(), q=ro.q.numpy(), q_ref=ref.q.numpy(),
+             u=ro.u.numpy(), u_cmd=ro.u.numpy(), q_measured=ro.q.numpy(), Ts=robot.Ts, L=robot.L)
 
 
 def _start_poses(q0: torch.Tensor, n: int, noise, gen: torch.Generator) -> torch.Tensor:

@@ -44,6 +44,15 @@ def script(fn):
     return run
 
 
+def mm1(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """x (..., K) @ w (K, N), computed as a batched matmul with a batch of one.
+
+    torch rounds a small product differently in ``mm`` and ``bmm``; a population trains
+    its stacked members with ``bmm``, so the single models use it too, and member i then
+    computes exactly what the single run with its seed computes."""
+    return (x.reshape(1, -1, x.shape[-1]) @ w.unsqueeze(0)).reshape(x.shape[:-1] + (w.shape[-1],))
+
+
 def get_activation(name: str):
     if name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r}; known: {', '.join(ACTIVATIONS)}")

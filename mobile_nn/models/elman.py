@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from ..scaling import Scaling
-from .base import Predictor, State, get_activation, register_scaling, script, uniform_
+from .base import Predictor, State, get_activation, mm1, register_scaling, script, uniform_
 
 __all__ = ["ModifiedElman", "pose_features"]
 
@@ -115,9 +115,9 @@ class ModifiedElman(Predictor):
     def step(self, u, q_in, state: State):
         hco_prev, h_prev = state
         hco = self.alpha * hco_prev + self.beta * h_prev
-        net = self.inputs(u, q_in) @ self.VH.mT + hco @ self.VC.mT - self.Vb
+        net = mm1(self.inputs(u, q_in), self.VH.mT) + mm1(hco, self.VC.mT) - self.Vb
         h = self.act(net)
-        O = h @ self.W.mT - self.Wb
+        O = mm1(h, self.W.mT) - self.Wb
         return self.decode(O, q_in), (hco, h)
 
     def metadata(self):
@@ -146,10 +146,10 @@ class ModifiedElman(Predictor):
             return super().record_states(u, q, q0=q0, parallel=parallel)
         T = u.shape[-2]
         q_in = q[..., :T, :]
-        pre = 0.5 * (self.inputs(u, q_in) @ self.VH.mT - self.Vb)
-        vc_half = 0.5 * self.VC.mT
+        pre = 0.5 * (mm1(self.inputs(u, q_in), self.VH.mT) - self.Vb)
+        vc_half = (0.5 * self.VC.mT).unsqueeze(0)
         hco_all, h_before, h_all = _context_recurrence(pre, vc_half, self.alpha, self.beta)
-        preds = self.decode(h_all @ self.W.mT - self.Wb, q_in)
+        preds = self.decode(mm1(h_all, self.W.mT) - self.Wb, q_in)
         return preds, [q_in, hco_all, h_before]
 
 
@@ -158,8 +158,11 @@ def _context_recurrence(pre: torch.Tensor, vc_half: torch.Tensor, alpha: torch.T
                         beta: torch.Tensor):
     """hco(k) = alpha hco(k-1) + beta h(k-1), h(k) = tanh(pre(k) + hco(k) VC^T / 2) over the
     time axis -2 of ``pre``: the context states before each step, the hidden states before
-    and after each step (the eager loop's ops, scripted: no interpreter per step)."""
-    hco = torch.zeros(pre.shape[:-2] + [vc_half.shape[-1]], dtype=pre.dtype)
+    and after each step (the eager loop's ops, scripted: no interpreter per step).
+    ``vc_half`` is (B, H, H): B = 1 for one network, B = P for P stacked ones whose
+    ``pre`` has the member dimension in front (see :func:`~.base.mm1`)."""
+    B, H = vc_half.shape[0], vc_half.shape[-1]
+    hco = torch.zeros(pre.shape[:-2] + [H], dtype=pre.dtype)
     h = hco
     hcos: list[torch.Tensor] = []
     hs: list[torch.Tensor] = []
@@ -167,7 +170,7 @@ def _context_recurrence(pre: torch.Tensor, vc_half: torch.Tensor, alpha: torch.T
         hcos.append(hco)
         hs.append(h)
         hco = hco * alpha + h * beta
-        h = torch.tanh(pre[..., k, :] + hco @ vc_half)
+        h = torch.tanh(pre[..., k, :] + (hco.reshape(B, -1, H) @ vc_half).reshape(hco.shape))
     hs.append(h)
     return torch.stack(hcos, dim=-2), torch.stack(hs[:-1], dim=-2), torch.stack(hs[1:], dim=-2)
 

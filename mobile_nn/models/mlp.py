@@ -4,7 +4,8 @@ from __future__ import annotations
 import torch
 
 from ..scaling import Scaling
-from .base import Controller, get_activation, register_scaling, uniform_
+from ..robot import wrap_angle
+from .base import Controller, get_activation, mm1, register_scaling, uniform_
 from .elman import pose_features
 
 __all__ = ["MLPController", "INPUTS"]
@@ -73,13 +74,13 @@ class MLPController(Controller):
         d = torch.cat((d1, (q_ref2 - q_ref1).expand_as(d1)), dim=-1)
         x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
         t1 = t[..., :1]
-        t = torch.cat((torch.atan2(torch.sin(t1), torch.cos(t1)), t[..., 1:]), dim=-1)
+        t = torch.cat((wrap_angle(t1), t[..., 1:]), dim=-1)
         e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
         return torch.cat((e / self.d_scale2, un), dim=-1)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        hc = self.act(z @ self.V.mT - self.Vb)
-        uff = hc @ self.W.mT - self.Wb
+        hc = self.act(mm1(z, self.V.mT) - self.Vb)
+        uff = mm1(hc, self.W.mT) - self.Wb
         return self.u_centre + self.u_scale * uff
 
     def metadata(self):

@@ -1,0 +1,173 @@
+"""N networks of one architecture as one module: parameters stacked over a leading
+member dimension P, evaluated by batched matmuls.
+
+Used to train a population of independently seeded models in one pass per step. Every
+operation is the one the single model runs, in the same order, with the member dimension
+in front: the matmuls become batched matmuls over P (each member's product has the shape
+the single model's has), biases and context gains are broadcast per member, and the
+elementwise maths is the single model's own code (its methods are called on this module,
+which carries the same buffer names). So member i computes what model i alone computes,
+bit for bit (tests/test_population.py checks it end to end).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from .base import State
+from .elman import ModifiedElman, _context_recurrence
+from .mlp import MLPController
+
+__all__ = ["StackedElman", "StackedMLP", "stackable"]
+
+_SHARED = ("u_centre", "u_scale", "d_scale", "q_centre", "q_scale", "d_scale2")
+
+
+def stackable(predictors: Sequence[nn.Module], controllers: Sequence[nn.Module]) -> str | None:
+    """None if these members can be stacked, else the reason they cannot."""
+    if not all(type(p) is ModifiedElman for p in predictors):
+        return "the predictor is not the modified Elman network"
+    if not all(type(c) is MLPController for c in controllers):
+        return "the controller is not the MLP"
+    for group in (predictors, controllers):
+        m0 = group[0]
+        if any(m.metadata() != m0.metadata() for m in group):
+            return "the members differ in architecture or scaling"
+    return None
+
+
+class _Stacked(nn.Module):
+    """Shared machinery: stacking members, per-member broadcasting, unstacking."""
+
+    _params: tuple[str, ...] = ()
+    _vectors: tuple[str, ...] = ()  # per-member vectors kept as (P, 1, k) for broadcasting
+
+    def _stack_from(self, members: Sequence[nn.Module]) -> None:
+        m0 = members[0]
+        self.P = len(members)
+        for name in self._params:
+            w = torch.stack([getattr(m, name).detach() for m in members])
+            if name in self._vectors:
+                w = w[:, None, :]
+            self.register_parameter(name, nn.Parameter(w.clone()))
+        for name in _SHARED:
+            if hasattr(m0, name):
+                b = getattr(m0, name)
+                if any(not torch.equal(getattr(m, name), b) for m in members):
+                    raise ValueError(f"members differ in {name}; they cannot be stacked")
+                self.register_buffer(name, b.clone())
+
+    def _mm(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """x (P, ..., n) @ w (P, n, k), one (M, n) @ (n, k) product per member."""
+        shape = x.shape
+        return (x.reshape(self.P, -1, shape[-1]) @ w).reshape(*shape[:-1], w.shape[-1])
+
+    def _pm(self, v: torch.Tensor, ndim: int) -> torch.Tensor:
+        """A per-member (P, 1, k) vector shaped to broadcast against a (P, ..., k) tensor."""
+        return v.reshape(self.P, *([1] * (ndim - 2)), v.shape[-1])
+
+    def member_state(self, i: int) -> dict:
+        """Member i's parameters under the single model's names and shapes."""
+        return {name: (getattr(self, name)[i, 0] if name in self._vectors else getattr(self, name)[i]).detach().clone()
+                for name in self._params}
+
+    @torch.no_grad()
+    def load_member(self, i: int, state: dict) -> None:
+        for name in self._params:
+            p = getattr(self, name)
+            if name in self._vectors:
+                p[i, 0].copy_(state[name])
+            else:
+                p[i].copy_(state[name])
+
+    @torch.no_grad()
+    def unstack_into(self, members: Sequence[nn.Module]) -> None:
+        for i, m in enumerate(members):
+            for name, w in self.member_state(i).items():
+                getattr(m, name).copy_(w)
+
+
+class StackedElman(_Stacked):
+    """P :class:`~mobile_nn.models.elman.ModifiedElman` networks (alpha, beta per member)."""
+
+    _params = ("VH", "VC", "Vb", "W", "Wb")
+    _vectors = ("Vb", "Wb")
+
+    def __init__(self, members: Sequence[ModifiedElman]):
+        super().__init__()
+        m0 = members[0]
+        self.hidden, self.act_name, self.target, self.features_kind = m0.hidden, m0.act_name, m0.target, \
+            m0.features_kind
+        self.act = m0.act
+        self._stack_from(members)
+        self.register_buffer("alpha", torch.stack([m.alpha for m in members])[:, None, :].clone())
+        self.register_buffer("beta", torch.stack([m.beta for m in members])[:, None, :].clone())
+
+    # the single model's elementwise maths, run on this module's (shared) scaling buffers
+    inputs = ModifiedElman.inputs
+    decode = ModifiedElman.decode
+
+    def initial_state(self, batch_shape) -> State:
+        z = self.VC.new_zeros((self.P,) + tuple(batch_shape) + (self.hidden,))
+        return (z, z)
+
+    def step(self, u, q_in, state: State):
+        hco_prev, h_prev = state
+        nd = hco_prev.dim()
+        hco = self._pm(self.alpha, nd) * hco_prev + self._pm(self.beta, nd) * h_prev
+        net = self._mm(self.inputs(u, q_in), self.VH.mT) + self._mm(hco, self.VC.mT) - self._pm(self.Vb, nd)
+        h = self.act(net)
+        O = self._mm(h, self.W.mT) - self._pm(self.Wb, nd)
+        return self.decode(O, q_in), (hco, h)
+
+    @torch.no_grad()
+    def record_states(self, u, q, q0=None, parallel=False):
+        """As :meth:`ModifiedElman.record_states`, for tensors with the member dimension
+        in front: u (P, B, T, 2), q (P, B, T+1, 3)."""
+        if parallel or self.act_name != "bipolar":
+            T = u.shape[-2]
+            state = self.initial_state(u.shape[1:-2])
+            q_in = q0 if parallel else q[..., 0, :]
+            preds, ins, states = [], [], []
+            for k in range(T):
+                if not parallel:
+                    q_in = q[..., k, :]
+                ins.append(q_in)
+                states.append(state)
+                q_in, state = self.step(u[..., k, :], q_in, state)
+                preds.append(q_in)
+            stacked = [torch.stack(ins, dim=-2)] + [torch.stack(s, dim=-2) for s in zip(*states)]
+            return torch.stack(preds, dim=-2), stacked
+        T = u.shape[-2]
+        q_in = q[..., :T, :]
+        nd = u.dim()
+        pre = 0.5 * (self._mm(self.inputs(u, q_in), self.VH.mT) - self._pm(self.Vb, nd))
+        vc_half = 0.5 * self.VC.mT
+        hco_all, h_before, h_all = _context_recurrence(pre, vc_half, self.alpha, self.beta)
+        preds = self.decode(self._mm(h_all, self.W.mT) - self._pm(self.Wb, nd), q_in)
+        return preds, [q_in, hco_all, h_before]
+
+
+class StackedMLP(_Stacked):
+    """P :class:`~mobile_nn.models.mlp.MLPController` networks."""
+
+    _params = ("V", "Vb", "W", "Wb")
+    _vectors = ("Vb", "Wb")
+
+    def __init__(self, members: Sequence[MLPController]):
+        super().__init__()
+        m0 = members[0]
+        self.hidden, self.inputs_kind, self.act_name, self.n_inputs = m0.hidden, m0.inputs_kind, m0.act_name, \
+            m0.n_inputs
+        self.act = m0.act
+        self._stack_from(members)
+
+    features = MLPController.features
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        nd = z.dim()
+        hc = self.act(self._mm(z, self.V.mT) - self._pm(self.Vb, nd))
+        uff = self._mm(hc, self.W.mT) - self._pm(self.Wb, nd)
+        return self.u_centre + self.u_scale * uff
