@@ -96,7 +96,14 @@ def batch_blocker(parts, cfg: dict) -> str | None:
         return "controller.train_robots=1"
     if (cfg.get("debug") or {}).get("kill_after"):
         return "debug.kill_after (fault injection needs stage checkpoints)"
-    return None
+    from .models.stacked import stackable
+    from .scaling import Scaling
+
+    # the architectures, from throwaway instances (their draws touch no member's generator)
+    robot = parts.robot
+    sc = Scaling.from_design(parts.excitation.u_range, parts.excitation.box, robot.Ts, robot.L)
+    probe = dict(scaling=sc, generator=torch.Generator().manual_seed(0))
+    return stackable([parts.make_predictor(**probe)], [parts.make_controller(**probe)])
 
 
 # --------------------------------------------------------------------------- batched

@@ -11,12 +11,12 @@ from _util import run_train
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("population")
     pop = root / "pop"
-    r = run_train(pop, "experiment=smoke", "figures=false", "population=3", "seed=4")
+    r = run_train(pop, "experiment=smoke", "figures=false", "population=3", "seed=4", "controller.epochs=6")
     assert r.returncode == 0, r.stderr[-3000:]
     singles = {}
     for s in (4, 5, 6):
         d = root / f"single_{s}"
-        r = run_train(d, "experiment=smoke", "figures=false", f"seed={s}")
+        r = run_train(d, "experiment=smoke", "figures=false", f"seed={s}", "controller.epochs=6")
         assert r.returncode == 0, r.stderr[-3000:]
         singles[s] = json.loads((d / "metrics.json").read_text())
     return pop, json.loads((pop / "metrics.json").read_text()), singles
@@ -28,7 +28,9 @@ def _numeric(m):
 
 
 def test_members_equal_single_runs(runs):
+    # batched over the member dimension, and still bit for bit the single runs
     _, m, singles = runs
+    assert m["population.mode"] == "batched"
     assert m["population.size"] == 3
     assert m["population.seeds"] == [4, 5, 6]
     assert len(m["population.per_seed"]) == 3
@@ -38,7 +40,7 @@ def test_members_equal_single_runs(runs):
         got = _numeric(row)
         assert set(ref) == set(got)
         for k, v in ref.items():
-            assert got[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+            assert got[k] == v, k
 
 
 def test_summary_keys(runs):
@@ -63,3 +65,78 @@ def test_outputs(runs):
     assert models["seeds"] == [4, 5, 6]
     assert len(models["predictor"]) == len(models["controller"]) == 3
     assert all((pop / "members" / str(i) / "metrics.json").is_file() for i in range(3))
+
+
+def test_member_that_reaches_stop_at_mse_stops_alone(tmp_path):
+    # a threshold some members reach before others: each stops at its own epoch, with
+    # its single run's weights and numbers
+    over = ("experiment=smoke", "figures=false", "controller.epochs=8", "+controller.stop_at_mse=1.0")
+    r = run_train(tmp_path / "pop", *over, "population=3", "seed=4")
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
+    assert m["population.mode"] == "batched"
+    epochs = []
+    for row in m["population.per_seed"]:
+        d = tmp_path / f"s{row['seed']}"
+        r = run_train(d, *over, f"seed={row['seed']}")
+        assert r.returncode == 0, r.stderr[-3000:]
+        single = json.loads((d / "metrics.json").read_text())
+        assert _numeric(row) == _numeric(single)
+        epochs.append(row["controller.epochs"])
+    assert len(set(epochs)) > 1, epochs  # otherwise this test checks nothing new
+
+
+def test_sequential_fallback_for_other_predictors(tmp_path):
+    r = run_train(tmp_path / "pop", "experiment=smoke", "figures=false", "predictor=gru", "population=2")
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
+    assert m["population.mode"] == "sequential"
+    assert "predictor" in m["population.sequential_because"]
+    r = run_train(tmp_path / "one", "experiment=smoke", "figures=false", "predictor=gru", "seed=1")
+    assert r.returncode == 0, r.stderr[-3000:]
+    single = json.loads((tmp_path / "one" / "metrics.json").read_text())
+    assert _numeric(m["population.per_seed"][1]) == _numeric(single)
+
+
+def test_stacked_modules_compute_each_members_numbers():
+    from mobile_nn.models.elman import ModifiedElman
+    from mobile_nn.models.mlp import MLPController
+    from mobile_nn.models.stacked import StackedElman, StackedMLP, stackable
+    from mobile_nn.scaling import Scaling
+
+    sc = Scaling.from_design((-0.45, 1.45), ((-0.25, -1.25, -4.85), (1.75, 1.25, 2.05)), 0.1, 0.306)
+    gens = [torch.Generator().manual_seed(s) for s in range(4)]
+    preds = [ModifiedElman(sc, generator=g) for g in gens]
+    ctrls = [MLPController(sc, generator=g) for g in gens]
+    assert stackable(preds, ctrls) is None
+    sp, sc_ = StackedElman(preds), StackedMLP(ctrls)
+    g = torch.Generator().manual_seed(9)
+    u = torch.rand((4, 3, 7, 2), generator=g, dtype=torch.float64)
+    q = torch.rand((4, 3, 8, 3), generator=g, dtype=torch.float64)
+    pred, states = sp.record_states(u, q)
+    par, _ = sp.record_states(u, None, q0=q[..., 0, :], parallel=True)
+    z = torch.rand((4, 3, 7, 8), generator=g, dtype=torch.float64)
+    out = sc_(z)
+    for i in range(4):
+        p_i, s_i = preds[i].record_states(u[i], q[i])
+        assert torch.equal(pred[i], p_i)
+        assert all(torch.equal(a[i], b) for a, b in zip(states, s_i))
+        assert torch.equal(par[i], preds[i].record_states(u[i], None, q0=q[i, :, 0], parallel=True)[0])
+        assert torch.equal(out[i], ctrls[i](z[i]))
+    # unstacking hands every member its own weights back (alpha, beta stay the member's)
+    fresh = [ModifiedElman(sc, generator=torch.Generator().manual_seed(100 + i)) for i in range(4)]
+    sp.unstack_into(fresh)
+    for a, b in zip(fresh, preds):
+        assert all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters()))
+
+
+def test_unstackable_members_are_named():
+    from mobile_nn.models.elman import ModifiedElman
+    from mobile_nn.models.mlp import MLPController
+    from mobile_nn.models.stacked import stackable
+    from mobile_nn.scaling import Scaling
+
+    sc = Scaling.from_design((-0.45, 1.45), ((-0.25, -1.25, -4.85), (1.75, 1.25, 2.05)), 0.1, 0.306)
+    preds = [ModifiedElman(sc, hidden=6), ModifiedElman(sc, hidden=7)]
+    ctrls = [MLPController(sc), MLPController(sc)]
+    assert "differ" in stackable(preds, ctrls)
