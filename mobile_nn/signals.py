@@ -26,14 +26,20 @@ def prbs(gen: torch.Generator, batch: int, n: int, lo: float, hi: float, hold: S
     h0, h1 = int(hold[0]), int(hold[1])
     nseg = n // h0 + 1
     dur = torch.randint(h0, h1 + 1, (batch, nseg), generator=gen)
-    ends = torch.cumsum(dur, dim=1)
-    idx = torch.searchsorted(ends, torch.arange(n).expand(batch, n).contiguous(), right=True)
+    # segment index of every sample: a cumulative count of the segment ends (the same as
+    # searchsorted(ends, arange(n), right=True), which is twice as slow); every row's
+    # ends are strictly increasing, and those past the end all land in column n
+    ends = torch.cumsum(dur, dim=1).clamp_(max=n)
+    idx = torch.zeros((batch, n + 1), dtype=torch.uint8).scatter_(1, ends, 1)[:, :n].cumsum(1, dtype=torch.int64)
     amp = lo + (hi - lo) * torch.rand((batch, nseg), generator=gen, dtype=dtype)
     out = torch.gather(amp, 1, idx)
     if small > 0:
         nsmall = -(-n // small_hold)
-        sign = 2.0 * torch.randint(0, 2, (batch, nsmall), generator=gen).to(dtype) - 1.0
-        out = out + small * sign.repeat_interleave(small_hold, dim=1)[:, :n]
+        bit = torch.randint(0, 2, (batch, nsmall), generator=gen)
+        if small_hold > 1:
+            bit = bit.repeat_interleave(small_hold, dim=1)[:, :n]
+        # small * (2 bit - 1) is exactly -small or +small: look it up instead
+        out += torch.take(torch.tensor([-small, small], dtype=dtype), bit)
     return out
 
 
@@ -157,18 +163,26 @@ class HybridPRBS:
                     f"excitation: only {got} of {want} PRBS realisations stayed inside the box "
                     f"after {trials} trials; widen excitation.box or narrow excitation.level_range")
             m = int(self.batch) if self.box is not None else want - got
+            # (2, m, n) viewed as (m, n, 2): a plain copy instead of interleaving the wheels
             u = torch.stack([prbs(gen, m, n, lo, hi, self.hold, self.small_amplitude,
-                                  self.small_hold, dtype) for _ in range(2)], dim=-1)
-            with torch.inference_mode():
-                q = robot.rollout(q0.expand(m, 3), u)
+                                  self.small_hold, dtype) for _ in range(2)]).permute(1, 2, 0)
             trials += m
+            with torch.inference_mode():
+                if self.box is None:
+                    q = robot.rollout(q0.expand(m, 3), u)
+                else:
+                    blo = torch.tensor(list(self.box[0]), dtype=dtype)
+                    bhi = torch.tensor(list(self.box[1]), dtype=dtype)
+                    if hasattr(robot, "rollout_inside"):
+                        ok, q = robot.rollout_inside(q0.expand(m, 3), u, blo, bhi)
+                    else:
+                        q = robot.rollout(q0.expand(m, 3), u)
+                        ok = ((q > blo) & (q < bhi)).all(dim=-1).all(dim=-1)
+                        q = q[ok]
             if self.box is not None:
-                blo = torch.tensor(list(self.box[0]), dtype=dtype)
-                bhi = torch.tensor(list(self.box[1]), dtype=dtype)
-                ok = ((q > blo) & (q < bhi)).all(dim=-1).all(dim=-1)
-                u, q = u[ok], q[ok]
+                u = u[ok]
             take = min(want - got, u.shape[0])
-            kept_u.append(u[:take].clone())
-            kept_q.append(q[:take].clone())
+            kept_u.append(u[:take].clone(memory_format=torch.contiguous_format))
+            kept_q.append(q[:take].clone(memory_format=torch.contiguous_format))
             got += take
         return ExcitationData(torch.cat(kept_u), torch.cat(kept_q), trials)

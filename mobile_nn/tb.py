@@ -4,9 +4,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from torch.utils.tensorboard import SummaryWriter
-from torch.utils.tensorboard.summary import hparams
-
 __all__ = ["Logger", "flat_hparams"]
 
 
@@ -30,7 +27,12 @@ class Logger:
     """Thin wrapper over SummaryWriter writing into ``log_dir`` (None disables it)."""
 
     def __init__(self, log_dir: str | Path | None):
-        self.writer = SummaryWriter(str(log_dir)) if log_dir is not None else None
+        self.writer = None
+        if log_dir is not None:
+            # imported here: tensorboard's protobufs are not needed without a log dir
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(log_dir))
 
     def scalar(self, tag: str, value: float, step: int) -> None:
         if self.writer is not None and isinstance(value, (int, float)) and math.isfinite(value):
@@ -46,6 +48,8 @@ class Logger:
         in the HParams tab."""
         if self.writer is None:
             return
+        from torch.utils.tensorboard.summary import hparams
+
         metrics = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)}
         exp, ssi, sei = hparams(hp, metrics)
         fw = self.writer._get_file_writer()

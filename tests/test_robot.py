@@ -115,3 +115,57 @@ def test_jacobian_u_matches_autograd():
         for j in range(5):
             Ja = torch.autograd.functional.jacobian(lambda uu: robot.step(q[i, j], uu), u[i, j])
             assert torch.allclose(J[i, j], Ja, atol=1e-14)
+
+
+def _bits(t):
+    return t.view(torch.int64)  # torch.equal treats -0.0 == 0.0; compare the bits
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_rollout_is_bit_identical_to_the_step_loop(seed):
+    """rollout integrates with cumulative sums; it must give exactly the loop's additions."""
+    gen = torch.Generator().manual_seed(seed)
+    robot = Unicycle(L=float(_rand(gen, 1, lo=0.05, hi=1.0)), Ts=float(_rand(gen, 1, lo=0.001, hi=0.5)))
+    B, N = int(torch.randint(1, 200, (1,), generator=gen)), int(torch.randint(0, 300, (1,), generator=gen))
+    q0 = _rand(gen, B, 3, lo=-5, hi=5)
+    u = _rand(gen, B, N, 2, lo=-2, hi=2)
+    assert torch.equal(_bits(robot.rollout(q0, u)), _bits(robot.rollout_steps(q0, u)))
+    # broadcast inputs, a single robot, extra leading dims
+    assert torch.equal(_bits(robot.rollout(q0, u[0])), _bits(robot.rollout_steps(q0, u[0])))
+    assert torch.equal(_bits(robot.rollout(q0[0], u[0])), _bits(robot.rollout_steps(q0[0], u[0])))
+    q4, u4 = q0.reshape(B, 1, 3).expand(B, 2, 3), u.reshape(B, 1, N, 2).expand(B, 2, N, 2)
+    assert torch.equal(_bits(robot.rollout(q4, u4)), _bits(robot.rollout_steps(q4, u4)))
+
+
+def test_rollout_fallbacks_match_the_step_loop():
+    robot = Unicycle()
+    gen = torch.Generator().manual_seed(0)
+    u = _rand(gen, 5, 40, 2)
+    q0 = _rand(gen, 5, 3)
+    q0[0] = torch.tensor([-0.0, 0.0, -0.0], dtype=F64)  # the loop keeps -0.0
+    assert torch.equal(_bits(robot.rollout(q0, u)), _bits(robot.rollout_steps(q0, u)))
+    assert torch.signbit(robot.rollout(q0, u)[0, 0]).tolist() == [True, False, True]
+    q32, u32 = q0.float(), u.float()
+    assert torch.equal(robot.rollout(q32, u32).view(torch.int32), robot.rollout_steps(q32, u32).view(torch.int32))
+    qg, ug = q0.clone().requires_grad_(True), u.clone().requires_grad_(True)
+    robot.rollout(qg, ug).sum().backward()
+    assert qg.grad is not None and ug.grad is not None
+    with pytest.raises(RuntimeError):
+        robot.rollout(q0[0], u)  # q0 must already have the batch shape (as for the loop)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_rollout_inside_is_the_filtered_rollout(seed):
+    robot = Unicycle()
+    gen = torch.Generator().manual_seed(seed)
+    q0 = torch.tensor([0.75, -0.1, math.pi / 2], dtype=F64).expand(500, 3)
+    u = _rand(gen, 500, 60, 2, lo=-0.4, hi=1.4)
+    u[0, 5, 0] = float("nan")
+    lo = torch.tensor([-0.25, -1.25, -4.85], dtype=F64)
+    hi = torch.tensor([1.75, 1.25, 2.05], dtype=F64)
+    ok, q = robot.rollout_inside(q0, u, lo, hi)
+    full = robot.rollout_steps(q0, u)
+    want = ((full > lo) & (full < hi)).all(dim=-1).all(dim=-1)
+    assert not want[0] and 0 < int(want.sum()) < 500
+    assert torch.equal(ok, want)
+    assert torch.equal(_bits(q), _bits(full[want]))

@@ -127,3 +127,79 @@ def test_unreachable_box_gives_clear_error(robot):
                      box=((0.7, -0.15, 1.5), (0.8, -0.05, 1.7)))
     with pytest.raises(RuntimeError, match="excitation"):
         exc.generate(robot, _gen(0))
+
+
+# ---- the straightforward implementation generate() and prbs() must reproduce bit for bit
+def _prbs_reference(gen, batch, n, lo, hi, hold, small, small_hold=1, dtype=torch.float64):
+    h0, h1 = int(hold[0]), int(hold[1])
+    nseg = n // h0 + 1
+    dur = torch.randint(h0, h1 + 1, (batch, nseg), generator=gen)
+    ends = torch.cumsum(dur, dim=1)
+    idx = torch.searchsorted(ends, torch.arange(n).expand(batch, n).contiguous(), right=True)
+    amp = lo + (hi - lo) * torch.rand((batch, nseg), generator=gen, dtype=dtype)
+    out = torch.gather(amp, 1, idx)
+    if small > 0:
+        nsmall = -(-n // small_hold)
+        sign = 2.0 * torch.randint(0, 2, (batch, nsmall), generator=gen).to(dtype) - 1.0
+        out = out + small * sign.repeat_interleave(small_hold, dim=1)[:, :n]
+    return out
+
+
+def _generate_reference(exc, robot, gen, n_sequences=None, dtype=torch.float64):
+    want = int(exc.n_sequences if n_sequences is None else n_sequences)
+    q0 = torch.tensor(list(exc.q0), dtype=dtype)
+    kept_u, kept_q, trials, got = [], [], 0, 0
+    while got < want:
+        m = int(exc.batch) if exc.box is not None else want - got
+        u = torch.stack([_prbs_reference(gen, m, exc.n_patterns, *exc.level_range, exc.hold, exc.small_amplitude,
+                                         exc.small_hold, dtype) for _ in range(2)], dim=-1)
+        q = robot.rollout_steps(q0.expand(m, 3), u)
+        trials += m
+        if exc.box is not None:
+            blo, bhi = (torch.tensor(list(b), dtype=dtype) for b in exc.box)
+            ok = ((q > blo) & (q < bhi)).all(dim=-1).all(dim=-1)
+            u, q = u[ok], q[ok]
+        take = min(want - got, u.shape[0])
+        kept_u.append(u[:take])
+        kept_q.append(q[:take])
+        got += take
+    return torch.cat(kept_u), torch.cat(kept_q), trials
+
+
+def _same(a, b):
+    return a.dtype == b.dtype and a.shape == b.shape and a.stride() == b.stride() and torch.equal(
+        a.view(torch.int64 if a.dtype == torch.float64 else torch.int32),
+        b.view(torch.int64 if b.dtype == torch.float64 else torch.int32))
+
+
+@pytest.mark.parametrize("kw, dtype", [
+    (dict(n_sequences=5, batch=3000), torch.float64),                     # the default box
+    (dict(n_sequences=3, batch=2000, small_hold=3, hold=(2, 7)), torch.float64),
+    (dict(n_sequences=2, n_patterns=40, batch=500, small_amplitude=0.0), torch.float64),
+    (dict(n_sequences=4, box=None), torch.float64),
+    (dict(n_sequences=2, batch=1500), torch.float32),
+])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_generate_matches_the_reference_implementation(kw, dtype, seed):
+    exc = HybridPRBS(**kw)
+    g_new, g_ref = _gen(seed), _gen(seed)
+    d = exc.generate(Unicycle(), g_new, dtype=dtype)
+    u, q, trials = _generate_reference(exc, Unicycle(), g_ref, dtype=dtype)
+    assert _same(d.u, u) and _same(d.q, q) and d.trials == trials
+    assert torch.equal(g_new.get_state(), g_ref.get_state())  # drew the same random numbers
+
+
+@pytest.mark.parametrize("small_hold", [1, 4])
+def test_prbs_matches_the_reference_implementation(small_hold):
+    for dtype in (torch.float64, torch.float32):
+        a = prbs(_gen(5), 300, 77, -0.4, 1.4, (3, 9), 0.05, small_hold, dtype)
+        b = _prbs_reference(_gen(5), 300, 77, -0.4, 1.4, (3, 9), 0.05, small_hold, dtype)
+        assert _same(a, b)
+
+
+def test_default_size_generate_matches_the_reference_implementation():
+    exc = HybridPRBS(n_sequences=20)  # conf/excitation/hybrid_prbs.yaml: 20 sequences, batches of 20000
+    d = exc.generate(Unicycle(), _gen(0))
+    u, q, trials = _generate_reference(exc, Unicycle(), _gen(0))
+    assert _same(d.u, u) and _same(d.q, q) and d.trials == trials
+    assert not d.u.is_inference() and not d.q.is_inference()  # usable as training data
