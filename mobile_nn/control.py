@@ -8,6 +8,7 @@ d q_m / d u of eq. 38-41. The control is then applied to the real robot.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -188,8 +189,13 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
     qr1, qr2 = _refs(ref, n)
     start = checkpoint.restore(controller, opt, res) if checkpoint is not None else 0
 
+    res.target_reached_unix = None
+
     def stop(mse: float) -> bool:
-        return cfg.stop_at_mse is not None and mse <= cfg.stop_at_mse
+        hit = cfg.stop_at_mse is not None and mse <= cfg.stop_at_mse
+        if hit and res.target_reached_unix is None:
+            res.target_reached_unix = time.time()  # wall clock, for benchmarks/time_to_target.py
+        return hit
 
     bar = tqdm(range(start, cfg.epochs), desc=f"controller/{stage}", disable=not progress, leave=False,
                dynamic_ncols=True, initial=start, total=cfg.epochs)
@@ -236,6 +242,7 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
             mse, model_mse = _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n,
                                            opt, frame, params, stage, ep)
             res.record(mse, ep, controller, cfg.keep_best, stage)
+            stop(mse)  # timestamp the first epoch at the target before logging and checkpoints
         res.model_history.append(model_mse)
         if log is not None:
             log("controller/tracking_mse", mse, ep)

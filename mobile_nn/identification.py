@@ -94,6 +94,21 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
     params = [p for p in predictor.parameters() if p.requires_grad]
     opt = make_optimizer(params, cfg)
     q_target = data.q[..., 1:, :]
+    written = getattr(predictor, "loss_and_grad", None) if len(params) == len(list(predictor.parameters())) \
+        else None
+
+    def loss_grad(u, q_in, state, q_t):
+        """The batched loss, its gradient left in .grad: written out when the model has it."""
+        out = written(u, q_in, state, q_t) if written is not None else None
+        if out is None:
+            q_hat, _ = predictor.step(u, q_in, state)
+            loss = _scaled_loss(predictor, q_t, q_hat).mean()
+            loss.backward()
+            return loss
+        for p, g in zip(params, out[1]):
+            p.grad = g
+        return out[0]
+
     start = checkpoint.restore(predictor, opt, res) if checkpoint is not None else 0
     bar = tqdm(range(start, cfg.epochs), desc=f"predictor/{stage}", disable=not progress, leave=False,
                dynamic_ncols=True, initial=start, total=cfg.epochs)
@@ -109,9 +124,7 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
             if cfg.optimizer == "lbfgs":
                 def closure():
                     opt.zero_grad(set_to_none=True)
-                    q_hat, _ = predictor.step(data.u, q_in, tuple(state))
-                    loss = _scaled_loss(predictor, q_target, q_hat).mean()
-                    loss.backward()
+                    loss = loss_grad(data.u, q_in, tuple(state), q_target)
                     check_finite(loss, params, stage, ep)
                     return loss
                 opt.step(closure)
@@ -119,11 +132,9 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
             else:
                 chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
             for idx in chunks:
-                q_hat, _ = predictor.step(data.u[..., idx, :], q_in[..., idx, :],
-                                          tuple(s[..., idx, :] for s in state))
-                loss = _scaled_loss(predictor, q_target[..., idx, :], q_hat).mean()
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
+                loss = loss_grad(data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
+                                 q_target[..., idx, :])
                 check_finite(loss, params, stage, ep)
                 opt.step()
         else:

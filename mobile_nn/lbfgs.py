@@ -21,6 +21,8 @@ from typing import Callable, Sequence
 
 import torch
 
+from .models.base import script
+
 __all__ = ["BatchedLBFGS"]
 
 
@@ -116,6 +118,27 @@ def _strong_wolfe(t, f, gtd, d_norm, max_ls, c1=1e-4, c2=0.9, tolerance_change=1
     return bracket[low], bf[low], bg[low], evals
 
 
+@script
+def _two_loop(G: torch.Tensor, S: torch.Tensor, Y: torch.Tensor, ro: torch.Tensor, H_diag: torch.Tensor,
+              k: int) -> torch.Tensor:
+    """The L-BFGS direction -H g for every member from the newest ``k`` history slots
+    (S, Y (P, m, n), newest last; an empty slot has ro = 0 and zero vectors, so it changes
+    nothing), row-wise, scripted: ~4m tiny ops with no interpreter between them."""
+    m = S.shape[1]
+    q = -G
+    al: list[torch.Tensor] = []
+    for i in range(m - 1, m - 1 - k, -1):
+        a = (S[:, i] * q).sum(1) * ro[:, i]
+        al.append(a)
+        q = q - a[:, None] * Y[:, i]
+    r = q * H_diag[:, None]
+    for j in range(k):
+        i = m - k + j
+        be = (Y[:, i] * r).sum(1) * ro[:, i]
+        r = r + S[:, i] * (al[k - 1 - j] - be)[:, None]
+    return r
+
+
 class BatchedLBFGS:
     """L-BFGS (strong-Wolfe line search) for P independent problems at once.
 
@@ -182,7 +205,8 @@ class BatchedLBFGS:
         z = like.new_zeros
         return {"n_iter": torch.zeros(P, dtype=torch.long), "func_evals": torch.zeros(P, dtype=torch.long),
                 "d": z((P, n)), "t": z(P), "S": z((P, m, n)), "Y": z((P, m, n)), "ro": z((P, m)),
-                "H_diag": like.new_ones(P), "prev_g": z((P, n)), "prev_loss": z(P)}
+                "H_diag": like.new_ones(P), "prev_g": z((P, n)), "prev_loss": z(P),
+                "count": torch.zeros(P, dtype=torch.long)}
 
     def state_dict(self) -> dict:
         return {"state": {k: v.clone() for k, v in self.state.items()},
@@ -237,18 +261,10 @@ class BatchedLBFGS:
                     st["ro"] = torch.where(upd[:, None], torch.cat((st["ro"][:, 1:], (1.0 / ys)[:, None]), 1),
                                            st["ro"])
                     st["H_diag"] = torch.where(upd, ys / (y * y).sum(1), st["H_diag"])
-                # two-loop recursion; empty history slots (ro = 0, zero vectors) change nothing
-                S, Y, ro = st["S"], st["Y"], st["ro"]
-                m = ro.shape[1]
-                al = [None] * m
-                q = -G
-                for i in range(m - 1, -1, -1):
-                    al[i] = (S[:, i] * q).sum(1) * ro[:, i]
-                    q = q - al[i][:, None] * Y[:, i]
-                r = q * st["H_diag"][:, None]
-                for i in range(m):
-                    be = (Y[:, i] * r).sum(1) * ro[:, i]
-                    r = r + S[:, i] * (al[i] - be)[:, None]
+                    st["count"] = st["count"] + upd.long()
+                # only the slots some member has filled (the others would add exact zeros)
+                k = min(int(st["count"].max()), st["ro"].shape[1])
+                r = _two_loop(G, st["S"], st["Y"], st["ro"], st["H_diag"], k)
                 d = torch.where(rest[:, None], r, d)
             if bool(first.any()):
                 d = torch.where(first[:, None], -G, d)

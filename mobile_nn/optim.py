@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .adam import Adam
 from .errors import Diverged
 from .lbfgs import BatchedLBFGS
 
@@ -79,9 +80,8 @@ def make_optimizer(params, cfg: StageConfig, batched: bool = False):
     """The stage's optimiser. ``batched``: the parameters carry a leading member dimension
     (a population); Adam and SGD are elementwise, so only L-BFGS needs to know."""
     if cfg.optimizer == "adam":
-        # foreach: one multi-tensor kernel per Adam op instead of a Python loop over the
-        # parameters (the same numbers, bit for bit)
-        return torch.optim.Adam(params, lr=cfg.lr, foreach=True)
+        # torch's foreach Adam, bit for bit, without the torch._dynamo import (mobile_nn/adam.py)
+        return Adam(params, lr=cfg.lr)
     if cfg.optimizer == "lbfgs":
         # torch.optim.LBFGS's algorithm, re-written so that a population's members each get
         # their own line search (mobile_nn/lbfgs.py); a single run takes the same code

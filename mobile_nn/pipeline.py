@@ -141,6 +141,8 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
             controller, predictor, robot, ref_train, q0_train, stage_config(ccfg),
             frame=ccfg.get("frame", "exact"), jacobian=ccfg.get("jacobian", "predictor"),
             log=logger.scalar, progress=progress, checkpoint=ck, horizon=int(ccfg.get("horizon", 1))))
+        if getattr(ctrl, "target_reached_unix", None) is not None:
+            timing["target_reached_unix"] = ctrl.target_reached_unix
         if not all(torch.equal(before[k], v) for k, v in predictor.state_dict().items()):
             raise RuntimeError("the predictor changed during controller training; it must stay frozen")
 

@@ -189,6 +189,19 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
     params = [p for p in stack.parameters() if p.requires_grad]
     opt = make_optimizer(params, cfg, batched=True)
     q_target = Q[..., 1:, :]
+
+    def loss_grad(u, q_in, state, q_t):
+        # the single run's loss_grad (identification.train_predictor), per member
+        out = stack.loss_and_grad(u, q_in, state, q_t)
+        if out is None:
+            q_hat, _ = stack.step(u, q_in, state)
+            loss = _scaled_loss(stack, q_t, q_hat).reshape(P, -1).mean(-1)
+            loss.sum().backward()
+            return loss
+        for p, g in zip(params, out[1]):
+            p.grad = g
+        return out[0]
+
     bar = tqdm(range(cfg.epochs), desc=f"predictor/{stage} x{P}", disable=not progress, leave=False,
                dynamic_ncols=True)
     for ep in bar:
@@ -201,9 +214,7 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
         if cfg.optimizer == "lbfgs":
             def closure():
                 opt.zero_grad(set_to_none=True)
-                q_hat, _ = stack.step(U, q_in, tuple(state))
-                loss = _scaled_loss(stack, q_target, q_hat).reshape(P, -1).mean(-1)
-                loss.sum().backward()
+                loss = loss_grad(U, q_in, tuple(state), q_target)
                 _check_finite(loss, params, stage, ep, seeds)
                 return loss
             opt.step(closure)
@@ -211,10 +222,9 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
         else:
             chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
         for idx in chunks:
-            q_hat, _ = stack.step(U[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state))
-            loss = _scaled_loss(stack, q_target[..., idx, :], q_hat).reshape(P, -1).mean(-1)
             opt.zero_grad(set_to_none=True)
-            loss.sum().backward()
+            loss = loss_grad(U[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
+                             q_target[..., idx, :])
             _check_finite(loss, params, stage, ep, seeds)
             opt.step()
         _log_epoch(log, f"predictor/{stage}_mse", mse, ep, members)

@@ -138,6 +138,24 @@ class ModifiedElman(Predictor):
                                     float(lr), bool(parallel))
         return float(sq) / (u.shape[0] * u.shape[1]), finite
 
+    def loss_and_grad(self, u, q_in, state: State, q_target):
+        """The identification loss (``identification._scaled_loss``, mean over patterns)
+        of one step from recorded states, and its gradient, written out (no autograd
+        graph: ~20 ops instead of ~70 per evaluation); None when this network is not the
+        bipolar one it is written for. Returns (loss, [dVH, dVC, dVb, dW, dWb])."""
+        if self.act_name != "bipolar":
+            return None
+        hco_prev, h_prev = state
+        hco = self.alpha * hco_prev + self.beta * h_prev
+        G = self.inputs(u, q_in)
+        base, s = (q_in, self.d_scale) if self.target == "increment" else (self.q_centre.expand_as(q_in),
+                                                                            self.q_scale)
+        flat = [t.reshape(1, -1, t.shape[-1]) for t in (G, hco, base, q_target)]
+        out = _sp_loss_grad(*flat, self.VH[None], self.VC[None], self.Vb[None, None], self.W[None],
+                            self.Wb[None, None], self.d_scale, s)
+        return out[0].reshape(()), [g.reshape(w.shape) for g, w in zip(out[1:], (self.VH, self.VC, self.Vb,
+                                                                                 self.W, self.Wb))]
+
     @torch.no_grad()
     def record_states(self, u, q, q0=None, parallel=False):
         # Series-parallel fast path: the inputs are known for all k, so their projection is
@@ -173,6 +191,30 @@ def _context_recurrence(pre: torch.Tensor, vc_half: torch.Tensor, alpha: torch.T
         h = torch.tanh(pre[..., k, :] + (hco.reshape(B, -1, H) @ vc_half).reshape(hco.shape))
     hs.append(h)
     return torch.stack(hcos, dim=-2), torch.stack(hs[:-1], dim=-2), torch.stack(hs[1:], dim=-2)
+
+
+@script
+def _sp_loss_grad(G: torch.Tensor, hco: torch.Tensor, base: torch.Tensor, q_t: torch.Tensor,
+                  VH: torch.Tensor, VC: torch.Tensor, Vb: torch.Tensor, W: torch.Tensor, Wb: torch.Tensor,
+                  d_scale: torch.Tensor, out_scale: torch.Tensor):
+    """Loss and gradient of :meth:`ModifiedElman.loss_and_grad` for B networks at once:
+    inputs (B, M, .), weights (B, ., .) with the biases (B, 1, .). Every product is a
+    batched matmul (bias sums too, against a row of ones), so network b's numbers do
+    not depend on B (see ``models.base.mm1``)."""
+    net = G @ VH.mT + hco @ VC.mT - Vb
+    h = torch.tanh(0.5 * net)
+    O = h @ W.mT - Wb
+    dq = q_t - (base + out_scale * O)
+    th = dq[..., 2:]
+    two_pi = 2.0 * math.pi
+    e = torch.cat((dq[..., :2], th - two_pi * torch.round(th / two_pi)), -1) / d_scale
+    M = G.shape[1]
+    loss = (0.5 * (e * e).sum(-1)).mean(-1)
+    # d loss / d O = -e (out_scale / d_scale) / M; then back through W and the bipolar layer
+    gO = e * (out_scale / d_scale) * (-1.0 / M)
+    ones = torch.ones((G.shape[0], 1, M), dtype=G.dtype)
+    gnet = (gO @ W) * (0.5 * (1.0 - h * h))
+    return loss, gnet.mT @ G, gnet.mT @ hco, -(ones @ gnet), gO.mT @ h, -(ones @ gO)
 
 
 @script

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from .base import State
-from .elman import ModifiedElman, _context_recurrence
+from .elman import ModifiedElman, _context_recurrence, _sp_loss_grad
 from .mlp import MLPController
 
 __all__ = ["StackedElman", "StackedMLP", "stackable"]
@@ -121,6 +121,20 @@ class StackedElman(_Stacked):
         h = self.act(net)
         O = self._mm(h, self.W.mT) - self._pm(self.Wb, nd)
         return self.decode(O, q_in), (hco, h)
+
+    def loss_and_grad(self, u, q_in, state: State, q_target):
+        """:meth:`ModifiedElman.loss_and_grad` for every member: losses (P,), gradients."""
+        if self.act_name != "bipolar":
+            return None
+        hco_prev, h_prev = state
+        nd = hco_prev.dim()
+        hco = self._pm(self.alpha, nd) * hco_prev + self._pm(self.beta, nd) * h_prev
+        G = self.inputs(u, q_in)
+        base, s = (q_in, self.d_scale) if self.target == "increment" else (self.q_centre.expand_as(q_in),
+                                                                            self.q_scale)
+        flat = [t.reshape(self.P, -1, t.shape[-1]) for t in (G, hco, base, q_target)]
+        out = _sp_loss_grad(*flat, self.VH, self.VC, self.Vb, self.W, self.Wb, self.d_scale, s)
+        return out[0], list(out[1:])
 
     @torch.no_grad()
     def record_states(self, u, q, q0=None, parallel=False):
