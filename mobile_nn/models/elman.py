@@ -138,6 +138,9 @@ class ModifiedElman(Predictor):
                                     float(lr), bool(parallel))
         return float(sq) / (u.shape[0] * u.shape[1]), finite
 
+    def _scripted_free_run(self) -> bool:
+        return self.act_name == "bipolar" and self.features_kind == "pose" and self.target == "increment"
+
     def loss_and_grad(self, u, q_in, state: State, q_target):
         """The identification loss (``identification._scaled_loss``, mean over patterns)
         of one step from recorded states, and its gradient, written out (no autograd
@@ -160,6 +163,11 @@ class ModifiedElman(Predictor):
     def record_states(self, u, q, q0=None, parallel=False):
         # Series-parallel fast path: the inputs are known for all k, so their projection is
         # one matmul and only the context recurrence is left in the Python loop.
+        if parallel and self._scripted_free_run():
+            preds, ins, hcos, hs = _free_run(u, q0, self.VH.mT[None], self.VC.mT[None], self.Vb, self.W.mT[None],
+                                             self.Wb, self.alpha, self.beta, self.u_centre, self.u_scale,
+                                             self.q_centre, self.q_scale, self.d_scale)
+            return preds, [ins, hcos, hs]
         if parallel or self.act_name != "bipolar":
             return super().record_states(u, q, q0=q0, parallel=parallel)
         T = u.shape[-2]
@@ -191,6 +199,37 @@ def _context_recurrence(pre: torch.Tensor, vc_half: torch.Tensor, alpha: torch.T
         h = torch.tanh(pre[..., k, :] + (hco.reshape(B, -1, H) @ vc_half).reshape(hco.shape))
     hs.append(h)
     return torch.stack(hcos, dim=-2), torch.stack(hs[:-1], dim=-2), torch.stack(hs[1:], dim=-2)
+
+
+@script
+def _free_run(u: torch.Tensor, q0: torch.Tensor, VHt: torch.Tensor, VCt: torch.Tensor, Vb: torch.Tensor,
+              Wt: torch.Tensor, Wb: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, u_c: torch.Tensor,
+              u_s: torch.Tensor, q_c: torch.Tensor, q_s: torch.Tensor, d_scale: torch.Tensor):
+    """The parallel (free-run) recording of the bipolar / pose-features / increment network:
+    ``Predictor.record_states(parallel=True)`` with the eager ``step``'s ops in the same
+    order, scripted. Weights (B, ., .) as in :func:`_context_recurrence`. Returns the
+    predictions and, per step, the pose input and the two states before it."""
+    B, H = VHt.shape[0], VCt.shape[-1]
+    hco = torch.zeros(q0.shape[:-1] + [H], dtype=q0.dtype)
+    h = hco
+    q_in = q0
+    preds: list[torch.Tensor] = []
+    ins: list[torch.Tensor] = []
+    hcos: list[torch.Tensor] = []
+    hs: list[torch.Tensor] = []
+    for k in range(u.shape[-2]):
+        ins.append(q_in)
+        hcos.append(hco)
+        hs.append(h)
+        hco = alpha * hco + beta * h
+        x = torch.cat(((u[..., k, :] - u_c) / u_s, (q_in - q_c) / q_s), -1)
+        net = (x.reshape(B, -1, x.shape[-1]) @ VHt).reshape(x.shape[:-1] + [H]) \
+            + (hco.reshape(B, -1, H) @ VCt).reshape(hco.shape) - Vb
+        h = torch.tanh(0.5 * net)
+        O = (h.reshape(B, -1, H) @ Wt).reshape(h.shape[:-1] + [Wt.shape[-1]]) - Wb
+        q_in = q_in + d_scale * O
+        preds.append(q_in)
+    return torch.stack(preds, -2), torch.stack(ins, -2), torch.stack(hcos, -2), torch.stack(hs, -2)
 
 
 @script

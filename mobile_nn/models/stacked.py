@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from .base import State
-from .elman import ModifiedElman, _context_recurrence, _sp_loss_grad
+from .elman import ModifiedElman, _context_recurrence, _free_run, _sp_loss_grad
 from .mlp import MLPController
 
 __all__ = ["StackedElman", "StackedMLP", "stackable"]
@@ -140,6 +140,13 @@ class StackedElman(_Stacked):
     def record_states(self, u, q, q0=None, parallel=False):
         """As :meth:`ModifiedElman.record_states`, for tensors with the member dimension
         in front: u (P, B, T, 2), q (P, B, T+1, 3)."""
+        if parallel and ModifiedElman._scripted_free_run(self):
+            nd = q0.dim()
+            preds, ins, hcos, hs = _free_run(u, q0, self.VH.mT, self.VC.mT, self._pm(self.Vb, nd), self.W.mT,
+                                             self._pm(self.Wb, nd), self._pm(self.alpha, nd),
+                                             self._pm(self.beta, nd), self.u_centre, self.u_scale,
+                                             self.q_centre, self.q_scale, self.d_scale)
+            return preds, [ins, hcos, hs]
         if parallel or self.act_name != "bipolar":
             T = u.shape[-2]
             state = self.initial_state(u.shape[1:-2])
