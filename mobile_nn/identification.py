@@ -94,20 +94,25 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
     params = [p for p in predictor.parameters() if p.requires_grad]
     opt = make_optimizer(params, cfg)
     q_target = data.q[..., 1:, :]
-    written = getattr(predictor, "loss_and_grad", None) if len(params) == len(list(predictor.parameters())) \
-        else None
+    written = hasattr(predictor, "loss_inputs") and len(params) == len(list(predictor.parameters()))
 
-    def loss_grad(u, q_in, state, q_t):
-        """The batched loss, its gradient left in .grad: written out when the model has it."""
-        out = written(u, q_in, state, q_t) if written is not None else None
-        if out is None:
-            q_hat, _ = predictor.step(u, q_in, state)
-            loss = _scaled_loss(predictor, q_t, q_hat).mean()
-            loss.backward()
+    def loss_fn(u, q_in, state, q_t):
+        """The batched loss of the current weights for fixed inputs, as a function that
+        leaves the gradient in .grad: written out when the model has it (its inputs
+        prepared once, for every evaluation of an L-BFGS step), else autograd."""
+        prep = predictor.loss_inputs(u, q_in, state, q_t) if written else None
+
+        def f():
+            if prep is None:
+                q_hat, _ = predictor.step(u, q_in, state)
+                loss = _scaled_loss(predictor, q_t, q_hat).mean()
+                loss.backward()
+                return loss
+            loss, grads = predictor.loss_and_grad_from(prep)
+            for p, g in zip(params, grads):
+                p.grad = g
             return loss
-        for p, g in zip(params, out[1]):
-            p.grad = g
-        return out[0]
+        return f
 
     start = checkpoint.restore(predictor, opt, res) if checkpoint is not None else 0
     bar = tqdm(range(start, cfg.epochs), desc=f"predictor/{stage}", disable=not progress, leave=False,
@@ -122,9 +127,11 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
             res.record(mse, ep, predictor, cfg.keep_best, stage)
             T = data.u.shape[-2]
             if cfg.optimizer == "lbfgs":
+                f = loss_fn(data.u, q_in, tuple(state), q_target)
+
                 def closure():
                     opt.zero_grad(set_to_none=True)
-                    loss = loss_grad(data.u, q_in, tuple(state), q_target)
+                    loss = f()
                     check_finite(loss, params, stage, ep)
                     return loss
                 opt.step(closure)
@@ -133,8 +140,8 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                 chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
             for idx in chunks:
                 opt.zero_grad(set_to_none=True)
-                loss = loss_grad(data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
-                                 q_target[..., idx, :])
+                loss = loss_fn(data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
+                               q_target[..., idx, :])()
                 check_finite(loss, params, stage, ep)
                 opt.step()
         else:

@@ -125,17 +125,18 @@ def _two_loop(G: torch.Tensor, S: torch.Tensor, Y: torch.Tensor, ro: torch.Tenso
     (S, Y (P, m, n), newest last; an empty slot has ro = 0 and zero vectors, so it changes
     nothing), row-wise, scripted: ~4m tiny ops with no interpreter between them."""
     m = S.shape[1]
+    Ss, Ys, ros = S.unbind(1), Y.unbind(1), ro.unbind(1)
     q = -G
     al: list[torch.Tensor] = []
     for i in range(m - 1, m - 1 - k, -1):
-        a = (S[:, i] * q).sum(1) * ro[:, i]
+        a = torch.linalg.vecdot(Ss[i], q) * ros[i]
         al.append(a)
-        q = q - a[:, None] * Y[:, i]
-    r = q * H_diag[:, None]
+        q = torch.addcmul(q, a.unsqueeze(1), Ys[i], value=-1.0)
+    r = q * H_diag.unsqueeze(1)
     for j in range(k):
         i = m - k + j
-        be = (Y[:, i] * r).sum(1) * ro[:, i]
-        r = r + S[:, i] * (al[k - 1 - j] - be)[:, None]
+        be = torch.linalg.vecdot(Ys[i], r) * ros[i]
+        r = torch.addcmul(r, Ss[i], (al[k - 1 - j] - be).unsqueeze(1))
     return r
 
 

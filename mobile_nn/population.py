@@ -190,17 +190,21 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
     opt = make_optimizer(params, cfg, batched=True)
     q_target = Q[..., 1:, :]
 
-    def loss_grad(u, q_in, state, q_t):
-        # the single run's loss_grad (identification.train_predictor), per member
-        out = stack.loss_and_grad(u, q_in, state, q_t)
-        if out is None:
-            q_hat, _ = stack.step(u, q_in, state)
-            loss = _scaled_loss(stack, q_t, q_hat).reshape(P, -1).mean(-1)
-            loss.sum().backward()
+    def loss_fn(u, q_in, state, q_t):
+        # the single run's loss_fn (identification.train_predictor), per member
+        prep = stack.loss_inputs(u, q_in, state, q_t)
+
+        def f():
+            if prep is None:
+                q_hat, _ = stack.step(u, q_in, state)
+                loss = _scaled_loss(stack, q_t, q_hat).reshape(P, -1).mean(-1)
+                loss.sum().backward()
+                return loss
+            loss, grads = stack.loss_and_grad_from(prep)
+            for p, g in zip(params, grads):
+                p.grad = g
             return loss
-        for p, g in zip(params, out[1]):
-            p.grad = g
-        return out[0]
+        return f
 
     bar = tqdm(range(cfg.epochs), desc=f"predictor/{stage} x{P}", disable=not progress, leave=False,
                dynamic_ncols=True)
@@ -212,9 +216,11 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
         _record(res, best, mse, ep, members, cfg.keep_best, stage, seeds)
         T = U.shape[-2]
         if cfg.optimizer == "lbfgs":
+            f = loss_fn(U, q_in, tuple(state), q_target)
+
             def closure():
                 opt.zero_grad(set_to_none=True)
-                loss = loss_grad(U, q_in, tuple(state), q_target)
+                loss = f()
                 _check_finite(loss, params, stage, ep, seeds)
                 return loss
             opt.step(closure)
@@ -223,8 +229,8 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
             chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
         for idx in chunks:
             opt.zero_grad(set_to_none=True)
-            loss = loss_grad(U[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
-                             q_target[..., idx, :])
+            loss = loss_fn(U[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
+                           q_target[..., idx, :])()
             _check_finite(loss, params, stage, ep, seeds)
             opt.step()
         _log_epoch(log, f"predictor/{stage}_mse", mse, ep, members)

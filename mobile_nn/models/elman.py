@@ -141,11 +141,10 @@ class ModifiedElman(Predictor):
     def _scripted_free_run(self) -> bool:
         return self.act_name == "bipolar" and self.features_kind == "pose" and self.target == "increment"
 
-    def loss_and_grad(self, u, q_in, state: State, q_target):
-        """The identification loss (``identification._scaled_loss``, mean over patterns)
-        of one step from recorded states, and its gradient, written out (no autograd
-        graph: ~20 ops instead of ~70 per evaluation); None when this network is not the
-        bipolar one it is written for. Returns (loss, [dVH, dVC, dVb, dW, dWb])."""
+    def loss_inputs(self, u, q_in, state: State, q_target):
+        """What :meth:`loss_and_grad_from` needs that does not depend on the weights (fixed
+        for a whole L-BFGS step), or None when this network is not the bipolar one the
+        written-out gradient is for."""
         if self.act_name != "bipolar":
             return None
         hco_prev, h_prev = state
@@ -153,11 +152,22 @@ class ModifiedElman(Predictor):
         G = self.inputs(u, q_in)
         base, s = (q_in, self.d_scale) if self.target == "increment" else (self.q_centre.expand_as(q_in),
                                                                             self.q_scale)
-        flat = [t.reshape(1, -1, t.shape[-1]) for t in (G, hco, base, q_target)]
+        return [t.reshape(1, -1, t.shape[-1]) for t in (G, hco, base, q_target)], s
+
+    def loss_and_grad_from(self, inputs):
+        """The identification loss (``identification._scaled_loss``, mean over patterns)
+        of one step from recorded states, and its gradient, written out (no autograd
+        graph: ~40 ops instead of ~110 per evaluation). Returns (loss, [dVH, dVC, dVb, dW, dWb])."""
+        flat, s = inputs
         out = _sp_loss_grad(*flat, self.VH[None], self.VC[None], self.Vb[None, None], self.W[None],
                             self.Wb[None, None], self.d_scale, s)
         return out[0].reshape(()), [g.reshape(w.shape) for g, w in zip(out[1:], (self.VH, self.VC, self.Vb,
                                                                                  self.W, self.Wb))]
+
+    def loss_and_grad(self, u, q_in, state: State, q_target):
+        """:meth:`loss_and_grad_from` of :meth:`loss_inputs` (None if not applicable)."""
+        inputs = self.loss_inputs(u, q_in, state, q_target)
+        return None if inputs is None else self.loss_and_grad_from(inputs)
 
     @torch.no_grad()
     def record_states(self, u, q, q0=None, parallel=False):

@@ -122,8 +122,8 @@ class StackedElman(_Stacked):
         O = self._mm(h, self.W.mT) - self._pm(self.Wb, nd)
         return self.decode(O, q_in), (hco, h)
 
-    def loss_and_grad(self, u, q_in, state: State, q_target):
-        """:meth:`ModifiedElman.loss_and_grad` for every member: losses (P,), gradients."""
+    def loss_inputs(self, u, q_in, state: State, q_target):
+        """:meth:`ModifiedElman.loss_inputs` for every member."""
         if self.act_name != "bipolar":
             return None
         hco_prev, h_prev = state
@@ -132,7 +132,11 @@ class StackedElman(_Stacked):
         G = self.inputs(u, q_in)
         base, s = (q_in, self.d_scale) if self.target == "increment" else (self.q_centre.expand_as(q_in),
                                                                             self.q_scale)
-        flat = [t.reshape(self.P, -1, t.shape[-1]) for t in (G, hco, base, q_target)]
+        return [t.reshape(self.P, -1, t.shape[-1]) for t in (G, hco, base, q_target)], s
+
+    def loss_and_grad_from(self, inputs):
+        """:meth:`ModifiedElman.loss_and_grad_from` for every member: losses (P,), gradients."""
+        flat, s = inputs
         out = _sp_loss_grad(*flat, self.VH, self.VC, self.Vb, self.W, self.Wb, self.d_scale, s)
         return out[0], list(out[1:])
 
