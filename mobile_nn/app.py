@@ -181,6 +181,11 @@ def validate(cfg: DictConfig) -> None:
     if not (isinstance(cfg.get("dtype"), str) and cfg.get("dtype") in DTYPES):
         raise ConfigError(f"dtype={show(cfg.get('dtype'))}: must be one of {list(DTYPES)}")
     _require_positive(cfg, "threads", integer=True)
+    from .ckernels import MODES
+
+    kernels = cfg.get("kernels", "auto")
+    if kernels not in MODES:
+        raise ConfigError(f"kernels={show(kernels)}: must be one of {list(MODES)}")
     positive("population", integer=True)
     _require_positive(cfg, "validation_sequences", integer=True)
     positive("checkpoint.every", integer=True, allow_zero=True)

@@ -517,10 +517,15 @@ def _fast_online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, 
     if not _plain_sgd(opt):
         return None
     c = controller
-    qb = q0.reshape(-1, 3)
-    with torch.no_grad():
-        sq, msq, finite = _online_epoch_sgd(
-            qb, qr1[:n], (qr2 - qr1)[:n], c.V, c.Vb, c.W, c.Wb, c.u_centre, c.u_scale, c.d_scale2,
-            e.VH, e.VC, e.Vb, e.W, e.Wb, e.alpha, e.beta, e.q_centre, e.q_scale, e.d_scale,
+    from .ckernels import mlp_online_epoch
+
+    qb = q0.reshape(-1, 3).contiguous()
+    args = (qb, qr1[:n].contiguous(), (qr2 - qr1)[:n].contiguous(), c.V, c.Vb, c.W, c.Wb, c.u_centre, c.u_scale,
+            c.d_scale2, e.VH, e.VC, e.Vb, e.W, e.Wb, e.alpha, e.beta, e.q_centre, e.q_scale, e.d_scale,
             float(opt.param_groups[0]["lr"]), frame == "literal", float(plant.Ts), float(plant.L))
-    return float(sq) / n, float(msq) / n, finite
+    out = mlp_online_epoch(*args)  # compiled, when available
+    if out is None:
+        with torch.no_grad():
+            out = _online_epoch_sgd(*args)
+    sq, msq, finite = out
+    return float(sq) / n, float(msq) / n, bool(finite)

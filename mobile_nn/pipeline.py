@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from . import ckernels
 from .checkpoint import StageCheckpoint, save_checkpoint, save_npz, write_json
 from .control import closed_loop, train_controller
 from .errors import Diverged
@@ -85,6 +86,7 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
     out = Path(out_dir)
     t_start = time.perf_counter()
     torch.set_num_threads(int(cfg.get("threads", 1)))
+    ckernels.set_mode(cfg.get("kernels", "auto"))
     dtype = DTYPES[cfg.get("dtype", "float64")]
     progress = bool(cfg.get("progress", True))
     g_exc, g_val, g_pred, g_ctrl = seed_generators(cfg["seed"], 4)

@@ -451,8 +451,10 @@ def _run_batched(parts, cfg: dict, out_dir) -> dict:
         timing["evaluation"] = time.perf_counter() - t
         for name in ("predictor.pt", "controller.pt", "rollout.npz"):
             shutil.copyfile(out / "members" / "0" / name, out / name)
-        models = {"seeds": seeds, "predictor": [p.state_dict() for p in preds],
-                  "controller": [c.state_dict() for c in ctrls]}
+        models = {"seeds": seeds, "predictor": [], "controller": []}
+        for i in range(n):  # as the sequential path stores them: each member's checkpoint dict
+            for kind in ("predictor", "controller"):
+                models[kind].append(load_checkpoint(out / "members" / str(i) / f"{kind}.pt"))
         buf = io.BytesIO()
         torch.save(models, buf)
         atomic_write_bytes(out / "population_models.pt", buf.getvalue())

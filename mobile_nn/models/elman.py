@@ -132,11 +132,16 @@ class ModifiedElman(Predictor):
         if not (self.act_name == "bipolar" and self.features_kind == "pose" and self.target == "increment"
                 and all(p.requires_grad for p in (self.VH, self.VC, self.Vb, self.W, self.Wb))):
             return None
-        with torch.no_grad():
-            sq, finite = _sgd_epoch(u, q, self.VH, self.VC, self.Vb, self.W, self.Wb, self.alpha, self.beta,
-                                    self.u_centre, self.u_scale, self.q_centre, self.q_scale, self.d_scale,
-                                    float(lr), bool(parallel))
-        return float(sq) / (u.shape[0] * u.shape[1]), finite
+        from ..ckernels import elman_sgd_epoch
+
+        args = (u, q, self.VH, self.VC, self.Vb, self.W, self.Wb, self.alpha, self.beta, self.u_centre,
+                self.u_scale, self.q_centre, self.q_scale, self.d_scale)
+        out = elman_sgd_epoch(*args, float(lr), bool(parallel))  # compiled, when available
+        if out is None:
+            with torch.no_grad():
+                out = _sgd_epoch(*args, float(lr), bool(parallel))
+        sq, finite = out
+        return float(sq) / (u.shape[0] * u.shape[1]), bool(finite)
 
     def _scripted_free_run(self) -> bool:
         return self.act_name == "bipolar" and self.features_kind == "pose" and self.target == "increment"
