@@ -60,7 +60,8 @@ def test_controller_epoch_matches_torchscript(literal):
     for _ in range(1):
         sq_c, msq_c, fin_c = ckernels.mlp_online_epoch(q0, qr1, (qr2 - qr1).contiguous(), *a, *rest, 0.05,
                                                        literal, 0.1, 0.306)
-        sq_t, msq_t, fin_t = _online_epoch_sgd(q0, qr1, qr2 - qr1, *b, *rest, 0.05, literal, 0.1, 0.306)
+        with torch.no_grad():
+            sq_t, msq_t, fin_t = _online_epoch_sgd(q0, qr1, qr2 - qr1, *b, *rest, 0.05, literal, 0.1, 0.306)
         assert fin_c and fin_t
         assert sq_c == pytest.approx(float(sq_t), rel=1e-10)
         assert msq_c == pytest.approx(float(msq_t), rel=1e-10)
