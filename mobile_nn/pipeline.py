@@ -160,12 +160,8 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
             t = time.perf_counter()
             _figures(out, logger, robot, data, predictor, sp, par, ctrl, ref, ro)
             timing["figures"] = time.perf_counter() - t
-    except Diverged as e:
-        metrics.update({"status": "diverged", "diverged.stage": e.stage, "diverged.step": e.step,
-                        "diverged.reason": e.why})
-        raise
     except Exception as e:
-        metrics.update({"status": "error", "error": f"{type(e).__name__}: {e}"})
+        metrics.update(failure_metrics(e))
         raise
     finally:
         timing["total"] = time.perf_counter() - t_start
@@ -180,6 +176,13 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
         logger.close()
         write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def failure_metrics(e: Exception) -> dict:
+    """What metrics.json records about a run that stopped with ``e``."""
+    if isinstance(e, Diverged):
+        return {"status": "diverged", "diverged.stage": e.stage, "diverged.step": e.step, "diverged.reason": e.why}
+    return {"status": "error", "error": f"{type(e).__name__}: {e}"}
 
 
 def predictor_metrics(predictor: Predictor, data, val) -> dict:

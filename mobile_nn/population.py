@@ -363,7 +363,7 @@ def _run_batched(parts, cfg: dict, out_dir) -> dict:
     from .identification import predictor_mse
     from .models.stacked import StackedElman, StackedMLP, stackable
     from .pipeline import (DTYPES, _figures, _hparam_view, controller_setup, evaluate_controller,
-                           predictor_metrics, save_outputs, seed_generators, stage_config)
+                           failure_metrics, predictor_metrics, save_outputs, seed_generators, stage_config)
     from .scaling import Scaling
     from .tb import Logger, flat_hparams
 
@@ -466,12 +466,8 @@ def _run_batched(parts, cfg: dict, out_dir) -> dict:
         metrics["status"] = "ok" if all(m.get("status") == "ok" for m in per_seed) else "diverged"
         metrics.update(summarise(per_seed))
         metrics["population.per_seed"] = per_seed
-    except Diverged as e:
-        metrics.update({"status": "diverged", "diverged.stage": e.stage, "diverged.step": e.step,
-                        "diverged.reason": e.why})
-        raise
     except Exception as e:
-        metrics.update({"status": "error", "error": f"{type(e).__name__}: {e}"})
+        metrics.update(failure_metrics(e))
         raise
     finally:
         timing["total"] = timing["population_total"] = time.perf_counter() - t_start

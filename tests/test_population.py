@@ -140,3 +140,19 @@ def test_unstackable_members_are_named():
     preds = [ModifiedElman(sc, hidden=6), ModifiedElman(sc, hidden=7)]
     ctrls = [MLPController(sc), MLPController(sc)]
     assert "differ" in stackable(preds, ctrls)
+
+
+def test_batched_paths_for_other_elman_variants(tmp_path):
+    # trig features and tanh units take the stacked eager loop and the autograd loss
+    # instead of the scripted, written-out ones: still every member's single run exactly
+    over = ("experiment=smoke", "figures=false", "predictor.features=trig", "predictor.activation=tanh",
+            "controller.model.activation=tanh")
+    r = run_train(tmp_path / "pop", *over, "population=2", "seed=7")
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
+    assert m["population.mode"] == "batched"
+    for row in m["population.per_seed"]:
+        d = tmp_path / f"s{row['seed']}"
+        r = run_train(d, *over, f"seed={row['seed']}")
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert _numeric(row) == _numeric(json.loads((d / "metrics.json").read_text()))

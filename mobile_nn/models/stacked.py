@@ -16,7 +16,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from .base import State
+from .base import Predictor, State
 from .elman import ModifiedElman, _context_recurrence, _free_run, _sp_loss_grad
 from .mlp import MLPController
 
@@ -110,7 +110,8 @@ class StackedElman(_Stacked):
     decode = ModifiedElman.decode
 
     def initial_state(self, batch_shape) -> State:
-        z = self.VC.new_zeros((self.P,) + tuple(batch_shape) + (self.hidden,))
+        """Zeros for ``batch_shape`` = (P, ...): the member dimension included."""
+        z = self.VC.new_zeros(tuple(batch_shape) + (self.hidden,))
         return (z, z)
 
     def step(self, u, q_in, state: State):
@@ -152,19 +153,7 @@ class StackedElman(_Stacked):
                                              self.q_centre, self.q_scale, self.d_scale)
             return preds, [ins, hcos, hs]
         if parallel or self.act_name != "bipolar":
-            T = u.shape[-2]
-            state = self.initial_state(u.shape[1:-2])
-            q_in = q0 if parallel else q[..., 0, :]
-            preds, ins, states = [], [], []
-            for k in range(T):
-                if not parallel:
-                    q_in = q[..., k, :]
-                ins.append(q_in)
-                states.append(state)
-                q_in, state = self.step(u[..., k, :], q_in, state)
-                preds.append(q_in)
-            stacked = [torch.stack(ins, dim=-2)] + [torch.stack(s, dim=-2) for s in zip(*states)]
-            return torch.stack(preds, dim=-2), stacked
+            return Predictor.record_states(self, u, q, q0=q0, parallel=parallel)
         T = u.shape[-2]
         q_in = q[..., :T, :]
         nd = u.dim()
