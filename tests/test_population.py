@@ -142,11 +142,16 @@ def test_unstackable_members_are_named():
     assert "differ" in stackable(preds, ctrls)
 
 
-def test_batched_paths_for_other_elman_variants(tmp_path):
-    # trig features and tanh units take the stacked eager loop and the autograd loss
-    # instead of the scripted, written-out ones: still every member's single run exactly
-    over = ("experiment=smoke", "figures=false", "predictor.features=trig", "predictor.activation=tanh",
-            "controller.model.activation=tanh")
+@pytest.mark.parametrize("extra", [
+    # the stacked eager free run and the autograd loss instead of the scripted, written-out ones
+    ("predictor.features=trig", "predictor.activation=tanh", "controller.model.activation=tanh"),
+    # the H-step loss through the plant's own Jacobian
+    ("controller.horizon=2", "jacobian=plant"),
+    # the eager closed loop (absolute-pose inputs), the literal frame, float32
+    ("controller.model.inputs=paper", "controller.frame=literal", "dtype=float32"),
+], ids=["trig-tanh", "horizon-plant", "paper-inputs-float32"])
+def test_batched_paths_for_other_variants(tmp_path, extra):
+    over = ("experiment=smoke", "figures=false", *extra)
     r = run_train(tmp_path / "pop", *over, "population=2", "seed=7")
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
