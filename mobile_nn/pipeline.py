@@ -138,6 +138,7 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
 
         # ---------------------------------------------------------------- controller
         controller, ref_train, q0_train, ref, q0 = controller_setup(parts, cfg, scaling, g_ctrl, dtype)
+        metrics.update(jacobian_metrics(predictor, robot, ref))
         before = {k: v.clone() for k, v in predictor.state_dict().items()}
         ctrl = stage("controller", controller, lambda ck: train_controller(
             controller, predictor, robot, ref_train, q0_train, stage_config(ccfg),
@@ -198,6 +199,29 @@ def predictor_metrics(predictor: Predictor, data, val) -> dict:
     if hasattr(predictor, "context_gain"):
         m["predictor.context_gain_max"] = float(predictor.context_gain().max())
     return m
+
+
+def jacobian_metrics(predictor: Predictor, robot: Unicycle, ref) -> dict:
+    """How well the predictor's d q_m / d u, the sensitivity the controller is trained
+    through (eq. 38-41), matches the plant's own along the reference: the relative
+    Frobenius error ||J_pred - J_plant|| / ||J_plant|| per step, with the predictor driven
+    by the reference's wheel speeds from the reference poses. The one-step MSE does not
+    measure this, and a controller trained through a wrong sensitivity goes wrong."""
+    from .robot import body_to_wheels
+
+    n = ref.n_steps
+    q = ref.q
+    u = body_to_wheels(torch.stack((ref.v[:n], ref.omega[:n]), -1), robot.L).to(q.dtype)
+    _, (q_in, *state) = predictor.record_states(u, q)
+    with torch.enable_grad():
+        u = u.clone().requires_grad_(True)
+        q_m, _ = predictor.step(u, q_in, tuple(state))
+        rows = [torch.autograd.grad(q_m[:, i].sum(), u, retain_graph=i < 2)[0] for i in range(3)]
+    J = torch.stack(rows, -2)  # each prediction depends on its own step's u only
+    Jp = robot.jacobian_u(q_in)
+    err = (torch.linalg.matrix_norm(J - Jp) / torch.linalg.matrix_norm(Jp)).double()
+    return {"predictor.jacobian_rel_error_median": float(err.median()),
+            "predictor.jacobian_rel_error_max": float(err.max())}
 
 
 def controller_setup(parts: Parts, cfg: dict, scaling: Scaling, g_ctrl: torch.Generator, dtype):

@@ -363,7 +363,8 @@ def _run_batched(parts, cfg: dict, out_dir) -> dict:
     from .identification import predictor_mse
     from .models.stacked import StackedElman, StackedMLP, stackable
     from .pipeline import (DTYPES, _figures, _hparam_view, controller_setup, evaluate_controller,
-                           failure_metrics, predictor_metrics, save_outputs, seed_generators, stage_config)
+                           failure_metrics, jacobian_metrics, predictor_metrics, save_outputs,
+                           seed_generators, stage_config)
     from .scaling import Scaling
     from .tb import Logger, flat_hparams
 
@@ -419,6 +420,8 @@ def _run_batched(parts, cfg: dict, out_dir) -> dict:
         t = time.perf_counter()
         setups = [controller_setup(parts, dict(cfg, seed=s), scaling, g[3], dtype) for s, g in zip(seeds, gens)]
         ctrls = [c for c, *_ in setups]
+        for i in range(n):
+            per_seed[i].update(jacobian_metrics(preds[i], robot, setups[i][3]))
         why = stackable(preds, ctrls)
         if why is not None:
             raise RuntimeError(f"population: {why}")

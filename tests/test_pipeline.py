@@ -203,3 +203,32 @@ def test_different_seed_gives_different_metrics(smoke_metrics, repeat_runs):
     assert b["seed"] == 1
     for k in ("predictor.series_parallel_mse", "predictor.parallel_mse", "tracking.mse", "controller.train_mse"):
         assert a[k] != b[k], k
+
+
+def test_jacobian_metrics_zero_for_the_plant_itself_and_one_for_twice_it():
+    import torch
+
+    from mobile_nn.models.base import Predictor
+    from mobile_nn.pipeline import jacobian_metrics
+    from mobile_nn.robot import Unicycle
+    from mobile_nn.trajectories import Lemniscate
+
+    robot = Unicycle()
+
+    class PlantModel(Predictor):  # the exact kinematics, scaled by `gain` in u
+        def __init__(self, gain):
+            super().__init__()
+            self.gain = gain
+
+        def initial_state(self, batch_shape):
+            return ()
+
+        def step(self, u, q_in, state):
+            return robot.step(q_in, self.gain * u), ()
+
+    ref = Lemniscate().reference(100, robot.Ts, lookahead=8)
+    m = jacobian_metrics(PlantModel(1.0), robot, ref)
+    assert m["predictor.jacobian_rel_error_max"] < 1e-12
+    m = jacobian_metrics(PlantModel(2.0), robot, ref)
+    assert abs(m["predictor.jacobian_rel_error_median"] - 1.0) < 1e-9
+    assert abs(m["predictor.jacobian_rel_error_max"] - 1.0) < 1e-9
