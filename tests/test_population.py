@@ -161,3 +161,22 @@ def test_batched_paths_for_other_variants(tmp_path, extra):
         r = run_train(d, *over, f"seed={row['seed']}")
         assert r.returncode == 0, r.stderr[-3000:]
         assert _numeric(row) == _numeric(json.loads((d / "metrics.json").read_text()))
+
+
+def test_tensorboard_has_member0_curves_population_spread_and_hparams(runs):
+    from tensorboard.backend.event_processing import event_accumulator as ea
+
+    pop, _, _ = runs
+    files = sorted((pop / "tb").glob("events.out.tfevents.*"))
+    assert files
+    tags, hparams = set(), {}
+    for f in files:
+        acc = ea.EventAccumulator(str(f), size_guidance={ea.SCALARS: 0, ea.TENSORS: 0})
+        acc.Reload()
+        tags |= set(acc.Tags()["scalars"])
+        hparams.update(acc.PluginTagToContent("hparams"))
+    for t in ("predictor/series_parallel_mse", "controller/tracking_mse",
+              "population/series_parallel_mse_mean", "population/tracking_mse_max"):
+        assert t in tags, (t, sorted(tags))
+    exp = b"".join(v for k, v in hparams.items() if k.endswith("experiment"))
+    assert b"population/tracking.mse.mean" in exp
