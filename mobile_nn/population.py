@@ -266,7 +266,11 @@ def train_controllers(cstack, pstack, plant, ref, Q0, cfg, frame, jacobian, hori
     def stop(mse: float) -> bool:
         return cfg.stop_at_mse is not None and mse <= cfg.stop_at_mse
 
-    fused = cstack.inputs_kind == "error" and cstack.act_name == "bipolar"
+    from .robot import Unicycle
+
+    # the single run's choice (control.closed_loop), so both take the same loop
+    fused = (cstack.inputs_kind == "error" and cstack.act_name == "bipolar" and type(plant) is Unicycle
+             and Q0.dtype == cstack.V.dtype)
     bar = tqdm(range(cfg.epochs), desc=f"controller/{stage} x{P}", disable=not progress, leave=False,
                dynamic_ncols=True)
     for ep in bar:
