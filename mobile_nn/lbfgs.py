@@ -206,8 +206,7 @@ class BatchedLBFGS:
         z = like.new_zeros
         return {"n_iter": torch.zeros(P, dtype=torch.long), "func_evals": torch.zeros(P, dtype=torch.long),
                 "d": z((P, n)), "t": z(P), "S": z((P, m, n)), "Y": z((P, m, n)), "ro": z((P, m)),
-                "H_diag": like.new_ones(P), "prev_g": z((P, n)), "prev_loss": z(P),
-                "count": torch.zeros(P, dtype=torch.long)}
+                "H_diag": like.new_ones(P), "prev_g": z((P, n)), "prev_loss": z(P)}
 
     def state_dict(self) -> dict:
         return {"state": {k: v.clone() for k, v in self.state.items()},
@@ -262,9 +261,9 @@ class BatchedLBFGS:
                     st["ro"] = torch.where(upd[:, None], torch.cat((st["ro"][:, 1:], (1.0 / ys)[:, None]), 1),
                                            st["ro"])
                     st["H_diag"] = torch.where(upd, ys / (y * y).sum(1), st["H_diag"])
-                    st["count"] = st["count"] + upd.long()
-                # only the slots some member has filled (the others would add exact zeros)
-                k = min(int(st["count"].max()), st["ro"].shape[1])
+                # only the slots some member has filled (ro = 1/ys > 0 there; the others
+                # would add exact zeros)
+                k = int((st["ro"] != 0).sum(1).max())
                 r = _two_loop(G, st["S"], st["Y"], st["ro"], st["H_diag"], k)
                 d = torch.where(rest[:, None], r, d)
             if bool(first.any()):

@@ -110,21 +110,17 @@ def batch_blocker(parts, cfg: dict) -> str | None:
 
 
 class _Best:
-    """Per-member keep-best snapshots of a stacked module's parameters."""
+    """Per-member keep-best snapshots of a stacked module's parameters (the scores and
+    epochs are in the members' StageResults)."""
 
-    def __init__(self, module, P: int):
-        self.module, self.mse = module, [float("inf")] * P
-        self.epoch = [-1] * P
+    def __init__(self, module):
+        self.module = module
         self.params = {k: v.detach().clone() for k, v in module.named_parameters()}
-        self.seen = [False] * P
 
     @torch.no_grad()
-    def update(self, mse: list[float], epoch: int, members, keep: bool) -> None:
-        better = [i for i in members if mse[i] < self.mse[i]]
-        for i in better:
-            self.mse[i], self.epoch[i], self.seen[i] = mse[i], epoch, True
-        if keep and better:
-            idx = torch.tensor(better)
+    def take(self, members: list[int]) -> None:
+        if members:
+            idx = torch.tensor(members)
             for k, v in self.module.named_parameters():
                 self.params[k][idx] = v.detach()[idx]
 
@@ -134,28 +130,27 @@ class _Best:
 
 
 def _record(res, best: _Best, mse: list[float], ep: int, members, keep: bool, stage: str, seeds) -> None:
-    """StageResult.record for each member in ``members`` (divergence checks included)."""
-    from .identification import DIVERGED_ABOVE
-
+    """StageResult.record (divergence checks included) for each member in ``members``,
+    the keep-best snapshot taken for those that improved."""
     for i in members:
-        m = mse[i]
-        if not math.isfinite(m):
-            raise Diverged(stage, ep, f"MSE became {m} (population member {i}, seed {seeds[i]})")
-        if m > DIVERGED_ABOVE:
-            raise Diverged(stage, ep, f"MSE {m:.3g} exceeded {DIVERGED_ABOVE:g} (m^2 + rad^2) "
-                                      f"(population member {i}, seed {seeds[i]})")
-        res[i].history.append(m)
-        if m < res[i].best_mse:
-            res[i].best_mse, res[i].best_epoch = m, ep
-    best.update(mse, ep, members, keep)
+        try:
+            res[i].record(mse[i], ep, None, False, stage)
+        except Diverged as e:
+            raise Diverged(e.stage, e.step, f"{e.why} (population member {i}, seed {seeds[i]})") from None
+    if keep:
+        best.take([i for i in members if res[i].best_epoch == ep])
 
 
-def _check_finite(loss, params, stage, ep, seeds):
-    grads = [p.grad.reshape(p.shape[0], -1) for p in params if p.grad is not None]
-    ok = torch.isfinite(torch.cat([loss.detach().reshape(-1, 1)] + grads, 1)).all(1)
+def _check_finite(loss, params, stage, ep, seeds, rows=None):
+    """Divergence check of every member's loss and gradient, or of the members ``rows``."""
+    if rows is None:
+        rows = torch.arange(loss.shape[0])
+    parts = [loss.detach()[rows].reshape(-1, 1)] + [p.grad[rows].reshape(len(rows), -1) for p in params
+                                                    if p.grad is not None]
+    ok = torch.isfinite(torch.cat(parts, 1)).all(1)
     if bool(ok.all()):
         return
-    i = int((~ok).nonzero()[0])
+    i = int(rows[int((~ok).nonzero()[0])])
     raise Diverged(stage, ep, f"non-finite loss or gradient (population member {i}, seed {seeds[i]})")
 
 
@@ -183,7 +178,7 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
     P = stack.P
     res = [StageResult() for _ in range(P)]
     members = list(range(P))
-    best = _Best(stack, P)
+    best = _Best(stack)
     if cfg.epochs == 0:
         return res, best
     params = [p for p in stack.parameters() if p.requires_grad]
@@ -244,7 +239,7 @@ def train_controllers(cstack, pstack, plant, ref, Q0, cfg, frame, jacobian, hori
     """:func:`mobile_nn.control.train_controller` (batched mode) for a stacked controller
     through a stacked frozen predictor; Q0 (P, R, 3) start poses. A member that reaches
     ``stop_at_mse`` stops (its weights no longer change) while the others go on."""
-    from .control import _mlp_unicycle_loop, _predict, _refs, Rollout, model_loss
+    from .control import Rollout, _closed_loop_eager, _mlp_unicycle_loop, _predict, _refs, model_loss
     from .identification import StageResult, pose_sq_error
     from .optim import lr_at, make_optimizer
 
@@ -256,7 +251,7 @@ def train_controllers(cstack, pstack, plant, ref, Q0, cfg, frame, jacobian, hori
     res = [StageResult() for _ in range(P)]
     for r in res:
         r.model_history = []
-    best = _Best(cstack, P)
+    best = _Best(cstack)
     n = ref.n_steps
     qr1, qr2 = _refs(ref, n)
     qe = ref.q_ext
@@ -282,7 +277,7 @@ def train_controllers(cstack, pstack, plant, ref, Q0, cfg, frame, jacobian, hori
                 ro = Rollout(*_mlp_unicycle_loop(Q0, qr1, qr2 - qr1, c.V, c.Vb, c.W, c.Wb, c.u_centre, c.u_scale,
                                                  c.d_scale2, float(plant.Ts), float(plant.L)))
             else:
-                ro = _closed_loop_stacked(cstack, plant, qr1, qr2, Q0, n)
+                ro = _closed_loop_eager(cstack, plant, qr1, qr2, Q0, n)
         mse = pose_sq_error(qr1, ro.q[:, 0, 1:]).mean(-1).tolist()
         _record(res, best, mse, ep, active, cfg.keep_best, stage, seeds)
         stopping = [i for i in active if stop(mse[i])]
@@ -315,7 +310,7 @@ def train_controllers(cstack, pstack, plant, ref, Q0, cfg, frame, jacobian, hori
             q_m = q_first
             opt.zero_grad(set_to_none=True)
             loss[aidx].sum().backward()
-            _check_finite_rows(loss, params, aidx, stage, ep, seeds)
+            _check_finite(loss, params, stage, ep, seeds, rows=aidx)
             if frozen:
                 keep = [p.detach()[fidx].clone() for p in params]
             opt.step()
@@ -334,33 +329,6 @@ def train_controllers(cstack, pstack, plant, ref, Q0, cfg, frame, jacobian, hori
         bar.set_postfix(mse0=f"{mse[0]:.2e}", active=len(active), refresh=False)
     bar.close()
     return res, best
-
-
-def _check_finite_rows(loss, params, aidx, stage, ep, seeds):
-    """Divergence check of the members being trained (rows ``aidx``)."""
-    rows = [loss.detach()[aidx].reshape(-1, 1)] + [p.grad[aidx].reshape(len(aidx), -1) for p in params
-                                                   if p.grad is not None]
-    ok = torch.isfinite(torch.cat(rows, 1)).all(1)
-    if bool(ok.all()):
-        return
-    i = int(aidx[int((~ok).nonzero()[0])])
-    raise Diverged(stage, ep, f"non-finite loss or gradient (population member {i}, seed {seeds[i]})")
-
-
-def _closed_loop_stacked(cstack, plant, qr1, qr2, Q0, n):
-    from .control import Rollout
-
-    q = Q0
-    u_prev = Q0.new_zeros(Q0.shape[:-1] + (2,))
-    qs, us, ups = [q], [], []
-    for k in range(n):
-        u = cstack(cstack.features(q, qr1[..., k, :], qr2[..., k, :], u_prev))
-        ups.append(u_prev)
-        q = plant.step(q, u)
-        qs.append(q)
-        us.append(u)
-        u_prev = u
-    return Rollout(torch.stack(qs, -2), torch.stack(us, -2), torch.stack(ups, -2))
 
 
 def _run_batched(parts, cfg: dict, out_dir) -> dict:
@@ -407,7 +375,7 @@ def _run_batched(parts, cfg: dict, out_dir) -> dict:
             keep = bool(ident[name].get("keep_best", True))
             for i, (p, d) in enumerate(zip(preds, datas)):
                 final = predictor_mse(p, d, parallel)
-                if keep and best.seen[i] and final > res[i].best_mse:
+                if keep and res[i].best_epoch >= 0 and final > res[i].best_mse:
                     p.load_state_dict({**p.state_dict(), **best.state(i)})
                     final = predictor_mse(p, d, parallel)
                 res[i].final_mse = final
@@ -441,7 +409,7 @@ def _run_batched(parts, cfg: dict, out_dir) -> dict:
         cstack.unstack_into(ctrls)
         if stage_config(ccfg).keep_best:
             for i, c in enumerate(ctrls):
-                if cbest.seen[i]:
+                if cres[i].best_epoch >= 0:
                     c.load_state_dict({**c.state_dict(), **cbest.state(i)})
         timing["controller"] = time.perf_counter() - t
 
