@@ -65,6 +65,9 @@ class StageResult:
                 self.best_state = copy.deepcopy(module.state_dict())
 
 
+SCRIPTED_LBFGS = True
+
+
 def _scaled_loss(predictor: Predictor, q_true, q_pred):
     # network units (error / largest one-step increment): x, y and theta equally weighted
     e = (q_true - q_pred) / predictor.d_scale
@@ -95,6 +98,9 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
     opt = make_optimizer(params, cfg)
     q_target = data.q[..., 1:, :]
     written = hasattr(predictor, "loss_inputs") and len(params) == len(list(predictor.parameters()))
+    # written-out models with a TorchScript objective (ModifiedElman) skip the interpreter
+    # in L-BFGS too; SCRIPTED_LBFGS = False forces the closure path (tests compare the two)
+    scripted_lbfgs = SCRIPTED_LBFGS and written and hasattr(predictor, "objective_from")
 
     def loss_fn(u, q_in, state, q_t):
         """The batched loss of the current weights for fixed inputs, as a function that
@@ -126,7 +132,16 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
             mse = float(pose_sq_error(q_target, pred).mean())
             res.record(mse, ep, predictor, cfg.keep_best, stage)
             T = data.u.shape[-2]
-            if cfg.optimizer == "lbfgs":
+            prep = None
+            if cfg.optimizer == "lbfgs" and scripted_lbfgs:
+                prep = predictor.loss_inputs(data.u, q_in, tuple(state), q_target)  # None: not bipolar
+            if prep is not None:
+                try:  # the same step, scripted end to end (the closure path below, bit for bit)
+                    opt.step_objective(predictor.objective_from(prep))
+                except FloatingPointError as e:
+                    raise Diverged(stage, ep, str(e)) from None
+                chunks = ()
+            elif cfg.optimizer == "lbfgs":
                 f = loss_fn(data.u, q_in, tuple(state), q_target)
 
                 def closure():

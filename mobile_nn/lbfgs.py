@@ -16,14 +16,25 @@ member and the single run with its seed take the same path.
 """
 from __future__ import annotations
 
+import functools
 import math
-from typing import Callable, Sequence
+from typing import Callable, Dict, List, Sequence, Tuple
 
 import torch
 
-from .models.base import script
+from .models.base import script, script_class
 
-__all__ = ["BatchedLBFGS"]
+__all__ = ["BatchedLBFGS", "Objective"]
+
+
+@functools.partial(script_class, interface=True)
+class Objective:
+    """A loss whose gradient is written out, for :meth:`BatchedLBFGS.step_objective`: a
+    TorchScript class whose ``evaluate`` maps the flat parameters X (1, n) to the loss (1,)
+    and the flat gradient (1, n), so a whole L-BFGS step runs without the interpreter."""
+
+    def evaluate(self, X: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        pass
 
 
 def _cubic_interpolate(x1, f1, g1, x2, f2, g2, bounds=None) -> float:
@@ -118,8 +129,7 @@ def _strong_wolfe(t, f, gtd, d_norm, max_ls, c1=1e-4, c2=0.9, tolerance_change=1
     return bracket[low], bf[low], bg[low], evals
 
 
-@script
-def _two_loop(G: torch.Tensor, S: torch.Tensor, Y: torch.Tensor, ro: torch.Tensor, H_diag: torch.Tensor,
+def _two_loop_fn(G: torch.Tensor, S: torch.Tensor, Y: torch.Tensor, ro: torch.Tensor, H_diag: torch.Tensor,
               k: int) -> torch.Tensor:
     """The L-BFGS direction -H g for every member from the newest ``k`` history slots
     (S, Y (P, m, n), newest last; an empty slot has ro = 0 and zero vectors, so it changes
@@ -138,6 +148,211 @@ def _two_loop(G: torch.Tensor, S: torch.Tensor, Y: torch.Tensor, ro: torch.Tenso
         be = torch.linalg.vecdot(Ys[i], r) * ros[i]
         r = torch.addcmul(r, Ss[i], (al[k - 1 - j] - be).unsqueeze(1))
     return r
+
+
+_two_loop = script(_two_loop_fn)  # plain above, so that _step_one can call it from TorchScript
+
+
+# ---------------------------------------------------------------------------------------
+# One problem (P = 1) with a written-out objective: the same step, scripted end to end.
+# Every tensor op is the one :meth:`BatchedLBFGS.step` runs on its (1, n) rows (so the
+# iterates are the same bits), and the float logic is :func:`_strong_wolfe`'s and
+# :func:`_cubic_interpolate`'s line by line; only the interpreter between them is gone.
+# tests/test_lbfgs.py checks the two paths against each other with ==. The helpers are
+# compiled as part of _step_one (which is what @script wraps).
+
+def _cubic_interpolate_s(x1: float, f1: float, g1: float, x2: float, f2: float, g2: float,
+                         lo: float, hi: float) -> float:
+    """:func:`_cubic_interpolate` with its exceptions as explicit tests (a zero
+    denominator, ``d1 ** 2`` overflowing) and ``min``/``max`` spelt out as Python's."""
+    if x1 - x2 != 0.0:
+        d1 = g1 + g2 - 3 * (f1 - f2) / (x1 - x2)
+        sq = d1 ** 2.0
+        if not (math.isinf(sq) and math.isfinite(d1)):
+            d2_square = sq - g1 * g2
+            if d2_square >= 0:
+                d2 = math.sqrt(d2_square)
+                ok = True
+                min_pos = 0.0
+                if x1 <= x2:
+                    den = g2 - g1 + 2 * d2
+                    if den != 0.0:
+                        min_pos = x2 - (x2 - x1) * ((g2 + d2 - d1) / den)
+                    else:
+                        ok = False
+                else:
+                    den = g1 - g2 + 2 * d2
+                    if den != 0.0:
+                        min_pos = x1 - (x1 - x2) * ((g1 + d2 - d1) / den)
+                    else:
+                        ok = False
+                if ok and math.isfinite(min_pos):
+                    r = min_pos
+                    if lo > r:
+                        r = lo
+                    if hi < r:
+                        r = hi
+                    return r
+    return (lo + hi) / 2.0
+
+
+def _evaluate_s(obj: Objective, X: torch.Tensor, Fs: List[torch.Tensor], Gs: List[torch.Tensor]):
+    """Evaluate at X, keep the result, stop on a non-finite loss or gradient (the
+    trainers' ``check_finite``)."""
+    F, G = obj.evaluate(X)
+    if not bool(torch.isfinite(torch.cat((F.reshape(1), G.reshape(-1)))).all()):
+        if not bool(torch.isfinite(F).all()):
+            raise RuntimeError("non-finite loss " + str(float(F.reshape(-1)[0])))
+        raise RuntimeError("non-finite gradient")
+    Fs.append(F)
+    Gs.append(G)
+
+
+def _strong_wolfe_s(obj: Objective, x_init: torch.Tensor, d: torch.Tensor, t: float, f: float, gtd: float,
+                    d_norm: float, max_ls: int, c1: float, c2: float, tolerance_change: float,
+                    Fs: List[torch.Tensor], Gs: List[torch.Tensor]) -> Tuple[float, int, int]:
+    """:func:`_strong_wolfe` driving ``obj`` itself; Fs, Gs hold the start point and get
+    each evaluation appended (evaluation k at index k + 1). Returns (t, number of the
+    accepted evaluation (-1: the start point), evaluations used)."""
+    tv = torch.full([1], t, dtype=x_init.dtype)
+    _evaluate_s(obj, x_init + tv[:, None] * d, Fs, Gs)
+    f_new = float(Fs[-1][0])
+    gtd_new = float((Gs[-1] * d).sum(1)[0])
+    ev = 0
+    evals = 1
+    t_prev, f_prev, g_prev, gtd_prev = 0.0, f, -1, gtd
+    done = False
+    ls_iter = 0
+    bracket: List[float] = []
+    bf: List[float] = []
+    bg: List[int] = []
+    bgtd: List[float] = []
+    while ls_iter < max_ls:
+        if f_new > (f + c1 * t * gtd) or (ls_iter > 1 and f_new >= f_prev):
+            bracket, bf, bg, bgtd = [t_prev, t], [f_prev, f_new], [g_prev, ev], [gtd_prev, gtd_new]
+            break
+        if abs(gtd_new) <= -c2 * gtd:
+            bracket, bf, bg = [t], [f_new], [ev]
+            done = True
+            break
+        if gtd_new >= 0:
+            bracket, bf, bg, bgtd = [t_prev, t], [f_prev, f_new], [g_prev, ev], [gtd_prev, gtd_new]
+            break
+        min_step = t + 0.01 * (t - t_prev)
+        max_step = t * 10
+        tmp = t
+        t = _cubic_interpolate_s(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, min_step, max_step)
+        t_prev, f_prev, g_prev, gtd_prev = tmp, f_new, ev, gtd_new
+        tv = torch.full([1], t, dtype=x_init.dtype)
+        _evaluate_s(obj, x_init + tv[:, None] * d, Fs, Gs)
+        f_new = float(Fs[-1][0])
+        gtd_new = float((Gs[-1] * d).sum(1)[0])
+        ev += 1
+        evals += 1
+        ls_iter += 1
+    if ls_iter == max_ls:
+        bracket, bf, bg = [0.0, t], [f, f_new], [-1, ev]
+
+    insuf_progress = False
+    low, high = (0, 1) if bf[0] <= bf[-1] else (1, 0)
+    while not done and ls_iter < max_ls:
+        if abs(bracket[1] - bracket[0]) * d_norm < tolerance_change:
+            break
+        b0, b1 = bracket[0], bracket[1]
+        t = _cubic_interpolate_s(b0, bf[0], bgtd[0], b1, bf[1], bgtd[1], b0 if b0 <= b1 else b1,
+                                 b1 if b0 <= b1 else b0)
+        b_hi = b1 if b1 > b0 else b0
+        b_lo = b1 if b1 < b0 else b0
+        eps = 0.1 * (b_hi - b_lo)
+        if min(b_hi - t, t - b_lo) < eps:
+            if insuf_progress or t >= b_hi or t <= b_lo:
+                t = b_hi - eps if abs(t - b_hi) < abs(t - b_lo) else b_lo + eps
+                insuf_progress = False
+            else:
+                insuf_progress = True
+        else:
+            insuf_progress = False
+        tv = torch.full([1], t, dtype=x_init.dtype)
+        _evaluate_s(obj, x_init + tv[:, None] * d, Fs, Gs)
+        f_new = float(Fs[-1][0])
+        gtd_new = float((Gs[-1] * d).sum(1)[0])
+        ev += 1
+        evals += 1
+        ls_iter += 1
+        if f_new > (f + c1 * t * gtd) or f_new >= bf[low]:
+            bracket[high], bf[high], bg[high], bgtd[high] = t, f_new, ev, gtd_new
+            low, high = (0, 1) if bf[0] <= bf[1] else (1, 0)
+        else:
+            if abs(gtd_new) <= -c2 * gtd:
+                done = True
+            elif gtd_new * (bracket[high] - bracket[low]) >= 0:
+                bracket[high], bf[high], bg[high], bgtd[high] = bracket[low], bf[low], bg[low], bgtd[low]
+            bracket[low], bf[low], bg[low], bgtd[low] = t, f_new, ev, gtd_new
+    return bracket[low], bg[low], evals
+
+
+@script
+def _step_one(obj: Objective, X: torch.Tensor, st: Dict[str, torch.Tensor], lr: float, max_iter: int,
+              max_eval: int, tol_grad: float, tol_change: float
+              ) -> Tuple[torch.Tensor, torch.Tensor, Dict[str, torch.Tensor]]:
+    """:meth:`BatchedLBFGS.step` for P = 1, scripted. Returns (loss at the start, the new
+    X, the optimiser's new state) (a dict passed in is copied, so ``st`` is returned)."""
+    Fs: List[torch.Tensor] = []
+    Gs: List[torch.Tensor] = []
+    _evaluate_s(obj, X, Fs, Gs)
+    orig_f, G = Fs[0].clone(), Gs[0].clone()
+    f = orig_f.clone()
+    st["func_evals"] += 1
+    current_evals = 1
+    active = bool(G.abs().amax(1)[0] > tol_grad)
+    n_iter = 0
+    while n_iter < max_iter and active:
+        n_iter += 1
+        st["n_iter"] += 1
+        first = int(st["n_iter"][0]) == 1
+        d = st["d"]
+        if not first:
+            y = G - st["prev_g"]
+            s = d * st["t"][:, None]
+            ys = (y * s).sum(1)
+            if bool(ys[0] > 1e-10):
+                st["S"] = torch.cat((st["S"][:, 1:], s[:, None]), 1)
+                st["Y"] = torch.cat((st["Y"][:, 1:], y[:, None]), 1)
+                st["ro"] = torch.cat((st["ro"][:, 1:], (torch.reciprocal(ys) * 1.0)[:, None]), 1)
+                st["H_diag"] = ys / (y * y).sum(1)
+            k = int((st["ro"] != 0).sum(1).max())
+            d = _two_loop_fn(G, st["S"], st["Y"], st["ro"], st["H_diag"], k)
+        else:
+            d = -G
+        st["d"] = d
+        st["prev_g"] = G
+        st["prev_loss"] = f
+        if first:
+            t0 = torch.clamp(torch.reciprocal(G.abs().sum(1)) * 1.0, max=1.0) * lr
+        else:
+            t0 = torch.full_like(f, lr)
+        gtd = (G * d).sum(1)
+        if float(gtd[0]) > -tol_change:  # no descent left: stop, keeping t0 as the last step
+            st["t"] = t0
+            break
+        x_init = X
+        Fs = [f]
+        Gs = [G]
+        t, pick, evals = _strong_wolfe_s(obj, x_init, d, float(t0[0]), float(f[0]), float(gtd[0]),
+                                         float(d.abs().amax(1)[0]), max_eval - current_evals, 1e-4, 0.9,
+                                         tol_change, Fs, Gs)
+        t_acc = torch.full_like(f, t)
+        current_evals += evals
+        st["func_evals"] += evals
+        f = Fs[pick + 1]
+        G = Gs[pick + 1]
+        st["t"] = t_acc
+        X = x_init + t_acc[:, None] * d
+        opt_cond = bool(G.abs().amax(1)[0] <= tol_grad)
+        small_step = bool((d * t_acc[:, None]).abs().amax(1)[0] <= tol_change)
+        small_change = bool((f - st["prev_loss"]).abs()[0] < tol_change)
+        active = current_evals < max_eval and not opt_cond and not small_step and not small_change
+    return orig_f, X, st
 
 
 class BatchedLBFGS:
@@ -334,3 +549,27 @@ class BatchedLBFGS:
             active = [a and current_evals[i] < max_eval and not opt_cond[i] and not small_step[i]
                       and not small_change[i] for i, a in enumerate(active)]
         return orig_f if self.batched else orig_f.reshape(())
+
+    @torch.no_grad()
+    def step_objective(self, obj) -> torch.Tensor:
+        """:meth:`step` for one problem (``batched=False``) whose loss and gradient come
+        from ``obj``, an :class:`Objective` of the flat parameters: the same iterates bit
+        for bit, the whole step in TorchScript. Raises FloatingPointError at a non-finite
+        loss or gradient. Returns the loss at the start of the step (a scalar)."""
+        if self.batched:
+            raise ValueError("step_objective is for one problem (batched=False)")
+        g = self.param_groups[0]
+        X = self._flat()
+        if not self.state:
+            self.state = self._init_state(X)
+        try:  # inference mode: ~15% less per-op overhead, and the state never meets autograd
+            with torch.inference_mode():
+                orig_f, X, st = _step_one(obj, X, self.state, float(g["lr"]), int(g["max_iter"]), int(g["max_eval"]),
+                                      float(g["tolerance_grad"]), float(g["tolerance_change"]))
+        except torch.jit.Error as e:
+            msg = next((ln.split("RuntimeError: ", 1)[1] for ln in str(e).splitlines()
+                        if "RuntimeError: non-finite" in ln), str(e).splitlines()[-1])
+            raise FloatingPointError(msg) from None
+        self.state = dict(st)
+        self._set(X)
+        return orig_f.reshape(())

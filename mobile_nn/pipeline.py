@@ -6,7 +6,9 @@ and the run's output directory.
 from __future__ import annotations
 
 import math
+import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -75,6 +77,20 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fa
     return run_single(parts, cfg, out_dir, resume=resume)
 
 
+def background(fn, *args, **kwargs) -> Future:
+    """``fn(*args, **kwargs)`` on a worker thread (torch ops release the GIL, so it runs on
+    another core); ``.result()`` returns its value or raises its exception."""
+    fut: Future = Future()
+
+    def work():
+        try:
+            fut.set_result(fn(*args, **kwargs))
+        except BaseException as e:
+            fut.set_exception(e)
+    threading.Thread(target=work, daemon=True, name=getattr(fn, "__name__", "background")).start()
+    return fut
+
+
 def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = False) -> dict:
     """Run identification and controller training, evaluate, write every output.
 
@@ -119,9 +135,11 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
     try:
         # ---------------------------------------------------------------- identification
         t = time.perf_counter()
+        # the validation sequences (own generator) are drawn on the second core meanwhile;
+        # they are first needed after identification
+        val_job = background(parts.excitation.generate, robot, g_val,
+                             n_sequences=int(cfg.get("validation_sequences", 1)), dtype=dtype)
         data = parts.excitation.generate(robot, g_exc, dtype=dtype)
-        val = parts.excitation.generate(robot, g_val, n_sequences=int(cfg.get("validation_sequences", 1)),
-                                        dtype=dtype)
         timing["excitation"] = time.perf_counter() - t
         scaling = Scaling.from_design(parts.excitation.u_range, parts.excitation.box, robot.Ts, robot.L,
                                       q_data=data.q)
@@ -134,7 +152,7 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
         par = stage("parallel", predictor, lambda ck: train_predictor(
             predictor, data, stage_config(ident["parallel"]), parallel=True, stage="parallel",
             log=logger.scalar, progress=progress, checkpoint=ck))
-        metrics.update(predictor_metrics(predictor, data, val))
+        metrics.update(predictor_metrics(predictor, data, val_job.result()))
 
         # ---------------------------------------------------------------- controller
         controller, ref_train, q0_train, ref, q0 = controller_setup(parts, cfg, scaling, g_ctrl, dtype)

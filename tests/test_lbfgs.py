@@ -96,3 +96,79 @@ def test_state_dict_resume_is_exact():
 def test_rejects_mismatched_member_dims():
     with pytest.raises(ValueError, match="leading member dimension"):
         BatchedLBFGS([torch.zeros(3, 2), torch.zeros(4, 2)], batched=True)
+
+
+# ---------------------------------------------------------------- scripted single-problem step
+def _sp_problem(dtype, seed=0):
+    from mobile_nn.models import ModifiedElman
+    from mobile_nn.robot import Unicycle
+    from mobile_nn.scaling import Scaling
+    from mobile_nn.signals import HybridPRBS
+
+    robot = Unicycle(L=0.306, Ts=0.1)
+    exc = HybridPRBS(n_patterns=60, n_sequences=4)
+    data = exc.generate(robot, torch.Generator().manual_seed(seed), dtype=dtype)
+    scaling = Scaling.from_design(exc.u_range, exc.box, robot.Ts, robot.L, q_data=data.q)
+    return ModifiedElman(scaling, generator=torch.Generator().manual_seed(seed), dtype=dtype), data
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_scripted_step_is_the_closure_step_bit_for_bit(dtype):
+    # the scripted step mirrors BatchedLBFGS.step op for op: after epochs that fill the
+    # history (20 pairs), restart line searches and stop early, every iterate, the state and
+    # the losses are equal, not close
+    import copy
+
+    pa, data = _sp_problem(dtype)
+    pb = copy.deepcopy(pa)
+    oa = BatchedLBFGS(list(pa.parameters()), lr=1.0, max_iter=20, history_size=20)
+    ob = BatchedLBFGS(list(pb.parameters()), lr=1.0, max_iter=20, history_size=20)
+    q_t = data.q[..., 1:, :]
+    for _ in range(6):
+        preps = []
+        for p in (pa, pb):
+            _, (q_in, *state) = p.record_states(data.u, data.q, q0=data.q[..., 0, :])
+            preps.append(p.loss_inputs(data.u, q_in, tuple(state), q_t))
+        fa = oa.step_objective(pa.objective_from(preps[0]))
+
+        def closure():
+            ob.zero_grad()
+            loss, grads = pb.loss_and_grad_from(preps[1])
+            for p, g in zip(pb.parameters(), grads):
+                p.grad = g
+            return loss
+        fb = ob.step(closure)
+        assert torch.equal(fa, fb)
+        assert all(torch.equal(a, b) for a, b in zip(pa.parameters(), pb.parameters()))
+        assert all(torch.equal(oa.state[k], ob.state[k]) for k in ob.state)
+    assert int(oa.state["func_evals"]) > 6 * 20  # line searches took extra evaluations
+    assert int((oa.state["ro"] != 0).sum()) == 20
+
+
+def test_scripted_step_stops_at_a_non_finite_loss():
+    pa, data = _sp_problem(torch.float64)
+    _, (q_in, *state) = pa.record_states(data.u, data.q, q0=data.q[..., 0, :])
+    q_t = data.q[..., 1:, :].clone()
+    q_t[0, 3, 0] = float("nan")
+    opt = BatchedLBFGS(list(pa.parameters()))
+    with pytest.raises(FloatingPointError, match="non-finite loss nan"):
+        opt.step_objective(pa.objective_from(pa.loss_inputs(data.u, q_in, tuple(state), q_t)))
+    with pytest.raises(ValueError, match="one problem"):
+        BatchedLBFGS([torch.zeros(2, 3)], batched=True).step_objective(None)
+
+
+def test_scripted_cubic_interpolation_matches_the_python_one():
+    from mobile_nn.lbfgs import _cubic_interpolate, _cubic_interpolate_s
+    from mobile_nn.models.base import script
+
+    scripted = script(_cubic_interpolate_s)  # as _step_one compiles it
+    g = torch.Generator().manual_seed(0)
+    cases = [(0.0, 1.0, -1.0, 1.0, 0.5, 0.2), (1.0, 1.0, -1.0, 1.0, 0.5, 0.2),  # x1 == x2
+             (0.0, 1.0, -1.0, 1.0, 1.0, -1.0), (0.0, 0.0, 1e200, 1.0, 0.0, 1e200),  # overflow
+             (0.0, 1.0, 1.0, 1.0, 1.0, 1.0), (2.0, 1.0, -3.0, 0.5, 2.0, 1.0)]
+    cases += [tuple((torch.randn(6, generator=g, dtype=torch.float64) * 3).tolist()) for _ in range(200)]
+    for x1, f1, g1, x2, f2, g2 in cases:
+        for bounds in (None, (min(x1, x2) - 1.0, max(x1, x2) + 2.0)):
+            lo, hi = bounds if bounds is not None else ((x1, x2) if x1 <= x2 else (x2, x1))
+            want = _cubic_interpolate(x1, f1, g1, x2, f2, g2, bounds=bounds)
+            assert scripted(x1, f1, g1, x2, f2, g2, lo, hi) == want

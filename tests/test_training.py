@@ -203,3 +203,23 @@ def test_predictor_controller_training_never_yields_nan(robot, scaling, trained_
 def test_stage_config_validation(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         StageConfig(**kw)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_scripted_lbfgs_stage_equals_the_closure_stage(scaling, data, dtype, monkeypatch):
+    # the default identification path (a whole L-BFGS step in TorchScript) against the
+    # closure path it replaces: the same history and weights, bit for bit
+    import mobile_nn.identification as ident
+
+    cfg = StageConfig(epochs=4, lr=1.0, optimizer="lbfgs", updates_per_epoch=20)
+    from mobile_nn.signals import ExcitationData
+
+    d = ExcitationData(data.u.to(dtype), data.q.to(dtype), data.trials)
+    out = []
+    for scripted in (True, False):
+        monkeypatch.setattr(ident, "SCRIPTED_LBFGS", scripted)
+        p = ModifiedElman(scaling, generator=_gen(0), dtype=dtype)
+        res = train_predictor(p, d, cfg, parallel=False, stage="sp", progress=False)
+        out.append((res.history, res.final_mse, [w.clone() for w in p.parameters()]))
+    assert out[0][0] == out[1][0] and out[0][1] == out[1][1]
+    assert all(torch.equal(a, b) for a, b in zip(out[0][2], out[1][2]))

@@ -44,6 +44,17 @@ def script(fn):
     return run
 
 
+def script_class(cls, interface: bool = False):
+    """``torch.jit.script`` (``interface``: ``torch.jit.interface``) of a class, as a
+    decorator, without the deprecation warning; names in its methods resolve in the module
+    that applies it (``_frames_up``)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.interface(cls) if interface else torch.jit.script(cls, _frames_up=1)
+
+
 def mm1(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """x (..., K) @ w (K, N), computed as a batched matmul with a batch of one.
 

@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import List, Sequence, Tuple
 
 import torch
 from torch import nn
 
 from ..scaling import Scaling
-from .base import Predictor, State, get_activation, mm1, register_scaling, script, uniform_
+from .base import Predictor, State, get_activation, mm1, register_scaling, script, script_class, uniform_
 
 __all__ = ["ModifiedElman", "pose_features"]
 
@@ -169,6 +169,13 @@ class ModifiedElman(Predictor):
         return out[0].reshape(()), [g.reshape(w.shape) for g, w in zip(out[1:], (self.VH, self.VC, self.Vb,
                                                                                  self.W, self.Wb))]
 
+    def objective_from(self, inputs):
+        """:meth:`loss_and_grad_from` as a :class:`~mobile_nn.lbfgs.Objective` of the flat
+        parameters [VH, VC, Vb, W, Wb] (for ``BatchedLBFGS.step_objective``)."""
+        flat, s = inputs
+        return _SPObjective(*flat, self.d_scale, s, [list(p.shape) for p in (self.VH, self.VC, self.Vb, self.W,
+                                                                             self.Wb)])
+
     def loss_and_grad(self, u, q_in, state: State, q_target):
         """:meth:`loss_and_grad_from` of :meth:`loss_inputs` (None if not applicable)."""
         inputs = self.loss_inputs(u, q_in, state, q_target)
@@ -247,8 +254,7 @@ def _free_run(u: torch.Tensor, q0: torch.Tensor, VHt: torch.Tensor, VCt: torch.T
     return torch.stack(preds, -2), torch.stack(ins, -2), torch.stack(hcos, -2), torch.stack(hs, -2)
 
 
-@script
-def _sp_loss_grad(G: torch.Tensor, hco: torch.Tensor, base: torch.Tensor, q_t: torch.Tensor,
+def _sp_loss_grad_fn(G: torch.Tensor, hco: torch.Tensor, base: torch.Tensor, q_t: torch.Tensor,
                   VH: torch.Tensor, VC: torch.Tensor, Vb: torch.Tensor, W: torch.Tensor, Wb: torch.Tensor,
                   d_scale: torch.Tensor, out_scale: torch.Tensor):
     """Loss and gradient of :meth:`ModifiedElman.loss_and_grad` for B networks at once:
@@ -269,6 +275,38 @@ def _sp_loss_grad(G: torch.Tensor, hco: torch.Tensor, base: torch.Tensor, q_t: t
     ones = torch.ones((G.shape[0], 1, M), dtype=G.dtype)
     gnet = (gO @ W) * (0.5 * (1.0 - h * h))
     return loss, gnet.mT @ G, gnet.mT @ hco, -(ones @ gnet), gO.mT @ h, -(ones @ gO)
+
+
+# plain above so that TorchScript code (_SPObjective) can call it: a wrapped function's
+# globals would be models.base's
+_sp_loss_grad = script(_sp_loss_grad_fn)
+
+
+@script_class
+class _SPObjective:
+    """The series-parallel loss of fixed recorded inputs as a function of the flat
+    parameters X (1, n) = [VH, VC, Vb, W, Wb]: :func:`_sp_loss_grad` on X's pieces (fresh
+    tensors, as the parameters are) and the gradient concatenated in the same order, which
+    is what the L-BFGS closure over :meth:`ModifiedElman.loss_and_grad_from` computes."""
+
+    def __init__(self, G: torch.Tensor, hco: torch.Tensor, base: torch.Tensor, q_t: torch.Tensor,
+                 d_scale: torch.Tensor, out_scale: torch.Tensor, shapes: List[List[int]]):
+        self.G, self.hco, self.base, self.q_t = G, hco, base, q_t
+        self.d_scale, self.out_scale = d_scale, out_scale
+        self.shapes = shapes
+
+    def evaluate(self, X: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        ws: List[torch.Tensor] = []
+        o = 0
+        for shp in self.shapes:
+            k = 1
+            for v in shp:
+                k *= v
+            ws.append(X[0, o:o + k].reshape(shp).clone())
+            o += k
+        out = _sp_loss_grad_fn(self.G, self.hco, self.base, self.q_t, ws[0][None], ws[1][None], ws[2][None, None],
+                            ws[3][None], ws[4][None, None], self.d_scale, self.out_scale)
+        return out[0].reshape(1), torch.cat([g.reshape(1, -1) for g in out[1:]], 1)
 
 
 @script
