@@ -25,6 +25,7 @@ from .trajectories import Reference
 __all__ = ["Rollout", "closed_loop", "train_controller", "model_loss", "FRAMES", "JACOBIANS"]
 
 FRAMES = ("exact", "literal")
+WRITTEN_CHUNKS = True  # False: every chunk through autograd (tests compare the two)
 JACOBIANS = ("predictor", "plant")
 
 
@@ -95,6 +96,93 @@ def _mlp_unicycle_loop(q0: torch.Tensor, qr1: torch.Tensor, dr: torch.Tensor, V:
         us.append(u)
         u_prev = u
     return torch.stack(qs, -2), torch.stack(us, -2), torch.stack(ups, -2)
+
+
+def _written_chunk(controller, predictor, frame: str, jacobian: str, horizon: int) -> bool:
+    """Whether a training chunk's loss and gradient can come from :func:`_chunk_loss_grad`
+    (the default pair, the paper's greedy loss) instead of autograd."""
+    from .models.elman import ModifiedElman
+
+    return (horizon == 1 and frame == "exact" and jacobian == "predictor" and _fusable(controller)
+            and type(predictor) is ModifiedElman and predictor._scripted_free_run()
+            and all(p.requires_grad for p in controller.parameters())
+            and controller.V.dtype == predictor.VH.dtype)
+
+
+@script
+def _chunk_loss_grad(q_m: torch.Tensor, up: torch.Tensor, hco_prev: torch.Tensor, h_prev: torch.Tensor,
+                     r1: torch.Tensor, r2: torch.Tensor, V: torch.Tensor, Vb: torch.Tensor, W: torch.Tensor,
+                     Wb: torch.Tensor, u_c: torch.Tensor, u_s: torch.Tensor, d_scale2: torch.Tensor,
+                     alpha: torch.Tensor, beta: torch.Tensor, pu_c: torch.Tensor, pu_s: torch.Tensor,
+                     q_c: torch.Tensor, q_s: torch.Tensor, VH: torch.Tensor, VC: torch.Tensor, pVb: torch.Tensor,
+                     pW: torch.Tensor, pWb: torch.Tensor, d_scale: torch.Tensor):
+    """One training chunk of the batched controller stage for the default pair (error-input
+    bipolar MLPController, bipolar pose/increment ModifiedElman, exact frame, H = 1): the
+    eager forward's ops (``features``, ``forward``, ``step``, :func:`model_loss`, mean), then
+    the backward autograd runs, written out: its formulas (``tanh_backward``, the bmm and
+    broadcast-sum rules, ``pow``'s ``grad * (2 * e)``), in its accumulation order (the
+    heading's three gradient terms arrive sin, wrap, cos), so the gradients are autograd's
+    bit for bit (tests/test_training.py), from ~50 ops instead of ~150 graph nodes.
+    Returns (loss, the one-step predictions q_m(k+1), dV, dVb, dW, dWb)."""
+    two_pi = 2.0 * math.pi
+    # ---- forward: MLPController.features (error inputs)
+    un = (up - u_c) / u_s
+    th = q_m[..., 2:3]
+    c, s = torch.cos(th), torch.sin(th)
+    d1 = r1 - q_m
+    d = torch.cat((d1, (r2 - r1).expand_as(d1)), dim=-1)
+    x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
+    t1 = t[..., :1]
+    t = torch.cat((t1 - two_pi * torch.round(t1 / two_pi), t[..., 1:]), dim=-1)
+    e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
+    z = torch.cat((e / d_scale2, un), dim=-1)
+    # MLPController.forward (mm1: batch-of-one bmm)
+    nz, nh = z.shape[-1], V.shape[0]
+    a1 = (z.reshape(1, -1, nz) @ V.mT.unsqueeze(0)).reshape(z.shape[:-1] + [nh])
+    hc = torch.tanh(0.5 * (a1 - Vb))
+    X = (hc.reshape(1, -1, nh) @ W.mT.unsqueeze(0)).reshape(hc.shape[:-1] + [2]) - Wb
+    u = u_c + u_s * X
+    # ModifiedElman.step
+    hco = alpha * hco_prev + beta * h_prev
+    G = torch.cat(((u - pu_c) / pu_s, (q_m - q_c) / q_s), dim=-1)
+    H = VH.shape[0]
+    net = (G.reshape(1, -1, G.shape[-1]) @ VH.mT.unsqueeze(0)).reshape(G.shape[:-1] + [H]) \
+        + (hco.reshape(1, -1, H) @ VC.mT.unsqueeze(0)).reshape(hco.shape[:-1] + [H]) - pVb
+    h = torch.tanh(0.5 * net)
+    O = (h.reshape(1, -1, H) @ pW.mT.unsqueeze(0)).reshape(h.shape[:-1] + [3]) - pWb
+    q2 = q_m + d_scale * O
+    # model_loss(frame="exact"): robot_frame_error, 0.5 |e|^2, mean
+    dx = r1[..., 0] - q2[..., 0]
+    dy = r1[..., 1] - q2[..., 1]
+    th2 = q2[..., 2]
+    c2, s2 = torch.cos(th2), torch.sin(th2)
+    ns2 = -s2
+    a = r1[..., 2] - th2
+    e2 = torch.stack((c2 * dx + s2 * dy, ns2 * dx + c2 * dy, a - two_pi * torch.round(a / two_pi)), dim=-1)
+    lk = 0.5 * (e2 ** 2).sum(-1)
+    loss = 0.0 + lk.mean()
+    # ---- backward, as autograd runs it
+    g = torch.ones([], dtype=q2.dtype).expand(lk.shape) / lk.numel()
+    g = (g * 0.5).unsqueeze(-1).expand(e2.shape)
+    g = g * (2.0 * e2.pow(1.0))
+    gA, gB, gD = g.unbind(-1)
+    g_dx = gA * c2 + gB * ns2
+    g_dy = gA * s2 + gB * c2
+    g_c2 = gA * dx + gB * dy
+    g_s2 = gA * dy + (-(gB * dx))
+    g_th = (g_s2 * th2.cos() + (-gD)) + g_c2 * -th2.sin()
+    g_O = torch.stack((-g_dx, -g_dy, g_th), dim=-1) * d_scale
+    g_h = g_O.reshape(1, -1, 3).bmm(pW.mT.unsqueeze(0).transpose(1, 2)).reshape(h.shape)
+    g_net = torch.ops.aten.tanh_backward(g_h, h) * 0.5
+    g_G = g_net.reshape(1, -1, H).bmm(VH.mT.unsqueeze(0).transpose(1, 2)).reshape(G.shape)
+    g_X = (g_G[..., 0:2] / pu_s) * u_s
+    g_Wb = torch.neg(g_X).sum([0, 1], keepdim=True).view(Wb.shape)
+    g_W = hc.reshape(1, -1, nh).transpose(1, 2).bmm(g_X.reshape(1, -1, 2)).squeeze(0).transpose(-2, -1)
+    g_hc = g_X.reshape(1, -1, 2).bmm(W.mT.unsqueeze(0).transpose(1, 2)).reshape(hc.shape)
+    g_a = torch.ops.aten.tanh_backward(g_hc, hc) * 0.5
+    g_Vb = torch.neg(g_a).sum([0, 1], keepdim=True).view(Vb.shape)
+    g_V = z.reshape(1, -1, nz).transpose(1, 2).bmm(g_a.reshape(1, -1, nh)).squeeze(0).transpose(-2, -1)
+    return loss, q2, g_V.contiguous(), g_Vb, g_W.contiguous(), g_Wb
 
 
 @torch.no_grad()
@@ -188,6 +276,8 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
     n = ref.n_steps
     qr1, qr2 = _refs(ref, n)
     start = checkpoint.restore(controller, opt, res) if checkpoint is not None else 0
+    written = WRITTEN_CHUNKS and cfg.mode == "batched" and _written_chunk(controller, predictor, frame, jacobian,
+                                                                          horizon)
 
     res.target_reached_unix = None
 
@@ -222,6 +312,20 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
                 q_m = ro.q[..., idx, :]
                 up = ro.u_prev[..., idx, :]
                 st = None if state is None else tuple(s[..., idx, :] for s in state)
+                if written:  # autograd's gradient, written out and scripted
+                    c, p = controller, predictor
+                    with torch.no_grad():
+                        loss, q_m, *grads = _chunk_loss_grad(
+                            q_m, up, st[0], st[1], qe[..., idx + 1, :], qe[..., idx + 2, :], c.V, c.Vb, c.W,
+                            c.Wb, c.u_centre, c.u_scale, c.d_scale2, p.alpha, p.beta, p.u_centre, p.u_scale,
+                            p.q_centre, p.q_scale, p.VH, p.VC, p.Vb, p.W, p.Wb, p.d_scale)
+                    opt.zero_grad(set_to_none=True)
+                    for w, gr in zip(params, grads):
+                        w.grad = gr
+                    check_finite(loss, params, stage, ep)
+                    opt.step()
+                    model_sq += float(pose_sq_error(qr1[..., idx, :], q_m).sum())
+                    continue
                 loss = 0.0
                 for j in range(horizon):
                     r1, r2 = qe[..., idx + 1 + j, :], qe[..., idx + 2 + j, :]

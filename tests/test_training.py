@@ -223,3 +223,24 @@ def test_scripted_lbfgs_stage_equals_the_closure_stage(scaling, data, dtype, mon
         out.append((res.history, res.final_mse, [w.clone() for w in p.parameters()]))
     assert out[0][0] == out[1][0] and out[0][1] == out[1][1]
     assert all(torch.equal(a, b) for a, b in zip(out[0][2], out[1][2]))
+
+
+def test_written_controller_chunks_equal_autograd(robot, scaling, trained_predictor, monkeypatch):
+    # the default pair's training chunks (forward and autograd's backward written out in
+    # TorchScript) against autograd itself: the same history and weights, bit for bit
+    import mobile_nn.control as control
+
+    ref = Lemniscate().reference(40, 0.1, lookahead=8)
+    q0 = _q0() + 0.05 * torch.randn(4, 3, generator=_gen(3), dtype=F64)
+    cfg = StageConfig(epochs=6, lr=0.015, optimizer="adam", updates_per_epoch=4, keep_best=False)
+    assert control._written_chunk(MLPController(scaling), trained_predictor, "exact", "predictor", 1)
+    assert not control._written_chunk(MLPController(scaling), trained_predictor, "literal", "predictor", 1)
+    assert not control._written_chunk(MLPController(scaling), trained_predictor, "exact", "predictor", 2)
+    out = []
+    for written in (True, False):
+        monkeypatch.setattr(control, "WRITTEN_CHUNKS", written)
+        ctrl = MLPController(scaling, generator=_gen(1))
+        res = train_controller(ctrl, trained_predictor, robot, ref, q0, cfg, progress=False)
+        out.append((res.history, res.model_history, [w.detach().clone() for w in ctrl.parameters()]))
+    assert out[0][0] == out[1][0] and out[0][1] == out[1][1]
+    assert all(torch.equal(a, b) for a, b in zip(out[0][2], out[1][2]))
