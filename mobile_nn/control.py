@@ -176,11 +176,12 @@ def _chunk_loss_grad(q_m: torch.Tensor, up: torch.Tensor, hco_prev: torch.Tensor
     g_net = torch.ops.aten.tanh_backward(g_h, h) * 0.5
     g_G = g_net.reshape(1, -1, H).bmm(VH.mT.unsqueeze(0).transpose(1, 2)).reshape(G.shape)
     g_X = (g_G[..., 0:2] / pu_s) * u_s
-    g_Wb = torch.neg(g_X).sum([0, 1], keepdim=True).view(Wb.shape)
+    lead = list(range(g_X.dim() - 1))  # autograd's sum_to over the broadcast (leading) dims
+    g_Wb = torch.neg(g_X).sum(lead, keepdim=True).view(Wb.shape)
     g_W = hc.reshape(1, -1, nh).transpose(1, 2).bmm(g_X.reshape(1, -1, 2)).squeeze(0).transpose(-2, -1)
     g_hc = g_X.reshape(1, -1, 2).bmm(W.mT.unsqueeze(0).transpose(1, 2)).reshape(hc.shape)
     g_a = torch.ops.aten.tanh_backward(g_hc, hc) * 0.5
-    g_Vb = torch.neg(g_a).sum([0, 1], keepdim=True).view(Vb.shape)
+    g_Vb = torch.neg(g_a).sum(lead, keepdim=True).view(Vb.shape)
     g_V = z.reshape(1, -1, nz).transpose(1, 2).bmm(g_a.reshape(1, -1, nh)).squeeze(0).transpose(-2, -1)
     return loss, q2, g_V.contiguous(), g_Vb, g_W.contiguous(), g_Wb
 

@@ -225,13 +225,15 @@ def test_scripted_lbfgs_stage_equals_the_closure_stage(scaling, data, dtype, mon
     assert all(torch.equal(a, b) for a, b in zip(out[0][2], out[1][2]))
 
 
-def test_written_controller_chunks_equal_autograd(robot, scaling, trained_predictor, monkeypatch):
+@pytest.mark.parametrize("robots", [(4,), (), (2, 3)])
+def test_written_controller_chunks_equal_autograd(robot, scaling, trained_predictor, monkeypatch, robots):
     # the default pair's training chunks (forward and autograd's backward written out in
-    # TorchScript) against autograd itself: the same history and weights, bit for bit
+    # TorchScript) against autograd itself: the same history and weights, bit for bit, for
+    # a batch of start poses, one robot, and a 2-D batch
     import mobile_nn.control as control
 
     ref = Lemniscate().reference(40, 0.1, lookahead=8)
-    q0 = _q0() + 0.05 * torch.randn(4, 3, generator=_gen(3), dtype=F64)
+    q0 = _q0() + 0.05 * torch.randn(robots + (3,), generator=_gen(3), dtype=F64)
     cfg = StageConfig(epochs=6, lr=0.015, optimizer="adam", updates_per_epoch=4, keep_best=False)
     assert control._written_chunk(MLPController(scaling), trained_predictor, "exact", "predictor", 1)
     assert not control._written_chunk(MLPController(scaling), trained_predictor, "literal", "predictor", 1)
