@@ -114,7 +114,8 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                 loss = _scaled_loss(predictor, q_t, q_hat).mean()
                 loss.backward()
                 return loss
-            loss, grads = predictor.loss_and_grad_from(prep)
+            with torch.no_grad():  # written out: recording an autograd graph would only cost
+                loss, grads = predictor.loss_and_grad_from(prep)
             for p, g in zip(params, grads):
                 p.grad = g
             return loss

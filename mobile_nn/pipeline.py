@@ -111,7 +111,7 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
     ccfg = cfg["controller"]
     every = int((cfg.get("checkpoint") or {}).get("every", 25))
     kill = (cfg.get("debug") or {}).get("kill_after")
-    logger = Logger(out / "tb")
+    logger = Logger(None)  # the run's own is opened once the first stage's data exist
     timing = {}
     metrics: dict = {"seed": int(cfg["seed"]), "status": "ok"}
 
@@ -135,12 +135,15 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
     try:
         # ---------------------------------------------------------------- identification
         t = time.perf_counter()
-        # the validation sequences (own generator) are drawn on the second core meanwhile;
-        # they are first needed after identification
-        val_job = background(parts.excitation.generate, robot, g_val,
-                             n_sequences=int(cfg.get("validation_sequences", 1)), dtype=dtype)
         data = parts.excitation.generate(robot, g_exc, dtype=dtype)
         timing["excitation"] = time.perf_counter() - t
+        # the validation sequences (their own generator; first needed after identification)
+        # and the TensorBoard writer are made on the second core while identification runs
+        # (its TorchScript releases the GIL); started after the training data, whose
+        # Python-side work they would otherwise slow down
+        val_job = background(parts.excitation.generate, robot, g_val,
+                             n_sequences=int(cfg.get("validation_sequences", 1)), dtype=dtype)
+        logger = Logger(out / "tb")
         scaling = Scaling.from_design(parts.excitation.u_range, parts.excitation.box, robot.Ts, robot.L,
                                       q_data=data.q)
         predictor = parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)

@@ -195,7 +195,8 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
                 loss = _scaled_loss(stack, q_t, q_hat).reshape(P, -1).mean(-1)
                 loss.sum().backward()
                 return loss
-            loss, grads = stack.loss_and_grad_from(prep)
+            with torch.no_grad():  # written out: recording an autograd graph would only cost
+                loss, grads = stack.loss_and_grad_from(prep)
             for p, g in zip(params, grads):
                 p.grad = g
             return loss

@@ -265,3 +265,18 @@ def test_metadata_is_plain(scaling):
     assert p.metadata()["kind"] == "elman" and p.metadata()["n_inputs"] == 5
     assert c.metadata()["kind"] == "mlp" and c.metadata()["n_inputs"] == 8
     assert p.metadata()["scaling"] == scaling.as_dict()
+
+
+@pytest.mark.parametrize("S", [(3,), (), (2, 2)])
+def test_scripted_free_run_equals_the_eager_loop_bit_for_bit(scaling, S):
+    # the parallel stage trains on these recordings: the scripted loop (3-D tensors, the
+    # wheel-speed scaling hoisted out of it) must give the eager step's numbers exactly
+    p = ModifiedElman(scaling, generator=_gen(5))
+    u, q = _sequence(S=int(torch.tensor(S).prod()) if S else 1, T=30)
+    u, q0 = u.reshape(S + (30, 2)), q[:, 0].reshape(S + (3,))
+    fast_pred, fast_states = p.record_states(u, None, q0=q0, parallel=True)
+    slow_pred, slow_states = Predictor.record_states(p, u, None, q0=q0, parallel=True)
+    assert fast_pred.shape == slow_pred.shape == S + (30, 3)
+    assert torch.equal(fast_pred, slow_pred)
+    for a, b in zip(fast_states, slow_states):
+        assert torch.equal(a, b)

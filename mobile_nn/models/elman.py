@@ -206,21 +206,29 @@ def _context_recurrence(pre: torch.Tensor, vc_half: torch.Tensor, alpha: torch.T
                         beta: torch.Tensor):
     """hco(k) = alpha hco(k-1) + beta h(k-1), h(k) = tanh(pre(k) + hco(k) VC^T / 2) over the
     time axis -2 of ``pre``: the context states before each step, the hidden states before
-    and after each step (the eager loop's ops, scripted: no interpreter per step).
-    ``vc_half`` is (B, H, H): B = 1 for one network, B = P for P stacked ones whose
-    ``pre`` has the member dimension in front (see :func:`~.base.mm1`)."""
+    and after each step (the eager loop's ops, scripted: no interpreter per step, and no
+    reshapes: the loop runs on (B, M, H)). ``vc_half`` is (B, H, H): B = 1 for one network,
+    B = P for P stacked ones whose ``pre`` has the member dimension in front (see
+    :func:`~.base.mm1`); alpha, beta (H,) or per member (B, ..., H)."""
     B, H = vc_half.shape[0], vc_half.shape[-1]
-    hco = torch.zeros(pre.shape[:-2] + [H], dtype=pre.dtype)
+    T = pre.shape[-2]
+    lead = pre.shape[:-2]
+    if alpha.dim() > 1:
+        alpha, beta = alpha.reshape([B, 1, -1]), beta.reshape([B, 1, -1])
+    pre3 = pre.reshape([B, -1, T, H])
+    hco = torch.zeros([B, pre3.shape[1], H], dtype=pre.dtype)
     h = hco
     hcos: list[torch.Tensor] = []
     hs: list[torch.Tensor] = []
-    for k in range(pre.shape[-2]):
+    for k in range(T):
         hcos.append(hco)
         hs.append(h)
         hco = hco * alpha + h * beta
-        h = torch.tanh(pre[..., k, :] + (hco.reshape(B, -1, H) @ vc_half).reshape(hco.shape))
+        h = torch.tanh(pre3[:, :, k] + hco @ vc_half)
     hs.append(h)
-    return torch.stack(hcos, dim=-2), torch.stack(hs[:-1], dim=-2), torch.stack(hs[1:], dim=-2)
+    shape = lead + [T, H]
+    return (torch.stack(hcos, dim=-2).reshape(shape), torch.stack(hs[:-1], dim=-2).reshape(shape),
+            torch.stack(hs[1:], dim=-2).reshape(shape))
 
 
 @script
@@ -228,30 +236,40 @@ def _free_run(u: torch.Tensor, q0: torch.Tensor, VHt: torch.Tensor, VCt: torch.T
               Wt: torch.Tensor, Wb: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, u_c: torch.Tensor,
               u_s: torch.Tensor, q_c: torch.Tensor, q_s: torch.Tensor, d_scale: torch.Tensor):
     """The parallel (free-run) recording of the bipolar / pose-features / increment network:
-    ``Predictor.record_states(parallel=True)`` with the eager ``step``'s ops in the same
-    order, scripted. Weights (B, ., .) as in :func:`_context_recurrence`. Returns the
-    predictions and, per step, the pose input and the two states before it."""
+    ``Predictor.record_states(parallel=True)`` with the eager ``step``'s arithmetic, scripted.
+    Weights (B, ., .) as in :func:`_context_recurrence`; per-member vectors (B, ..., H) or
+    shared (H,). The loop runs on (B, M, .) tensors (M: the other leading dims), so each
+    product is the eager bmm without reshapes around it, and the wheel-speed scaling,
+    elementwise, is done for all steps at once: the same numbers, ~17 ops a step instead of
+    ~26. Returns the predictions and, per step, the pose input and the two states before it."""
     B, H = VHt.shape[0], VCt.shape[-1]
-    hco = torch.zeros(q0.shape[:-1] + [H], dtype=q0.dtype)
+    T = u.shape[-2]
+    lead = q0.shape[:-1]
+    if Vb.dim() > 1:
+        Vb, Wb = Vb.reshape([B, 1, -1]), Wb.reshape([B, 1, -1])
+    if alpha.dim() > 1:
+        alpha, beta = alpha.reshape([B, 1, -1]), beta.reshape([B, 1, -1])
+    un = ((u - u_c) / u_s).reshape([B, -1, T, u.shape[-1]])
+    q_in = q0.reshape([B, -1, q0.shape[-1]])
+    hco = torch.zeros([B, q_in.shape[1], H], dtype=q0.dtype)
     h = hco
-    q_in = q0
     preds: list[torch.Tensor] = []
     ins: list[torch.Tensor] = []
     hcos: list[torch.Tensor] = []
     hs: list[torch.Tensor] = []
-    for k in range(u.shape[-2]):
+    for k in range(T):
         ins.append(q_in)
         hcos.append(hco)
         hs.append(h)
         hco = alpha * hco + beta * h
-        x = torch.cat(((u[..., k, :] - u_c) / u_s, (q_in - q_c) / q_s), -1)
-        net = (x.reshape(B, -1, x.shape[-1]) @ VHt).reshape(x.shape[:-1] + [H]) \
-            + (hco.reshape(B, -1, H) @ VCt).reshape(hco.shape) - Vb
-        h = torch.tanh(0.5 * net)
-        O = (h.reshape(B, -1, H) @ Wt).reshape(h.shape[:-1] + [Wt.shape[-1]]) - Wb
-        q_in = q_in + d_scale * O
+        x = torch.cat((un[:, :, k], (q_in - q_c) / q_s), -1)
+        h = torch.tanh(0.5 * (x @ VHt + hco @ VCt - Vb))
+        q_in = q_in + d_scale * (h @ Wt - Wb)
         preds.append(q_in)
-    return torch.stack(preds, -2), torch.stack(ins, -2), torch.stack(hcos, -2), torch.stack(hs, -2)
+    res: list[torch.Tensor] = []
+    for xs in (preds, ins, hcos, hs):
+        res.append(torch.stack(xs, -2).reshape(lead + [T, xs[0].shape[-1]]))
+    return res[0], res[1], res[2], res[3]
 
 
 def _sp_loss_grad_fn(G: torch.Tensor, hco: torch.Tensor, base: torch.Tensor, q_t: torch.Tensor,
