@@ -37,96 +37,122 @@ class Objective:
         pass
 
 
-def _cubic_interpolate(x1, f1, g1, x2, f2, g2, bounds=None) -> float:
-    """Minimiser of the cubic through (x1, f1, g1), (x2, f2, g2), clamped to ``bounds``."""
-    if bounds is not None:
-        lo, hi = bounds
-    else:
-        lo, hi = (x1, x2) if x1 <= x2 else (x2, x1)
-    try:
+def _cubic_interpolate(x1: float, f1: float, g1: float, x2: float, f2: float, g2: float, lo: float,
+                       hi: float) -> float:
+    """Minimiser of the cubic through (x1, f1, g1), (x2, f2, g2), clamped to [lo, hi];
+    the midpoint when the cubic is degenerate (coincident points, no real minimiser, an
+    overflow), as torch's ``_cubic_interpolate`` ends up doing."""
+    if x1 - x2 != 0.0:
         d1 = g1 + g2 - 3 * (f1 - f2) / (x1 - x2)
-        d2_square = d1 ** 2 - g1 * g2
-        if d2_square >= 0:
-            d2 = math.sqrt(d2_square)
-            if x1 <= x2:
-                min_pos = x2 - (x2 - x1) * ((g2 + d2 - d1) / (g2 - g1 + 2 * d2))
-            else:
-                min_pos = x1 - (x1 - x2) * ((g1 + d2 - d1) / (g1 - g2 + 2 * d2))
-            if math.isfinite(min_pos):
-                return min(max(min_pos, lo), hi)
-    except (ZeroDivisionError, OverflowError):
-        pass  # a degenerate cubic (coincident points): bisect, as torch's nan path ends up doing
+        sq = d1 ** 2.0
+        if not (math.isinf(sq) and math.isfinite(d1)):
+            d2_square = sq - g1 * g2
+            if d2_square >= 0:
+                d2 = math.sqrt(d2_square)
+                den = g2 - g1 + 2 * d2 if x1 <= x2 else g1 - g2 + 2 * d2
+                if den != 0.0:
+                    if x1 <= x2:
+                        min_pos = x2 - (x2 - x1) * ((g2 + d2 - d1) / den)
+                    else:
+                        min_pos = x1 - (x1 - x2) * ((g1 + d2 - d1) / den)
+                    if math.isfinite(min_pos):
+                        r = min_pos
+                        if lo > r:
+                            r = lo
+                        if hi < r:
+                            r = hi
+                        return r
     return (lo + hi) / 2.0
 
 
-def _strong_wolfe(t, f, gtd, d_norm, max_ls, c1=1e-4, c2=0.9, tolerance_change=1e-9):
-    """One member's line search as a generator: it yields each step size t to evaluate and
-    is sent back ``(f(t), g(t).d)``. Gradients are referred to by evaluation number (-1:
-    the start point), so no vectors are copied here. Returns (t, f, eval number of the
-    accepted point, evaluations used)."""
-    f_new, gtd_new = yield t
-    ev = 0
-    evals = 1
-    t_prev, f_prev, g_prev, gtd_prev = 0.0, f, -1, gtd
-    done = False
-    ls_iter = 0
-    bracket, bf, bg, bgtd = [], [], [], []
-    while ls_iter < max_ls:
-        if f_new > (f + c1 * t * gtd) or (ls_iter > 1 and f_new >= f_prev):
-            bracket, bf, bg, bgtd = [t_prev, t], [f_prev, f_new], [g_prev, ev], [gtd_prev, gtd_new]
-            break
-        if abs(gtd_new) <= -c2 * gtd:
-            bracket, bf, bg = [t], [f_new], [ev]
-            done = True
-            break
-        if gtd_new >= 0:
-            bracket, bf, bg, bgtd = [t_prev, t], [f_prev, f_new], [g_prev, ev], [gtd_prev, gtd_new]
-            break
-        # extrapolate
-        min_step = t + 0.01 * (t - t_prev)
-        max_step = t * 10
-        tmp = t
-        t = _cubic_interpolate(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, bounds=(min_step, max_step))
-        t_prev, f_prev, g_prev, gtd_prev = tmp, f_new, ev, gtd_new
-        f_new, gtd_new = yield t
-        ev += 1
-        evals += 1
-        ls_iter += 1
-    if ls_iter == max_ls:
-        bracket, bf, bg = [0.0, t], [f, f_new], [-1, ev]
+@script_class
+class _Wolfe:
+    """One member's strong-Wolfe line search (torch's / minFunc's bracketing and zoom) as
+    a state machine, so that P members can search in lockstep and a scripted step can
+    drive it too: evaluate at ``t``, pass f(t) and g(t).d to :meth:`tell`, which returns
+    True when the search is over; then :meth:`result`. Gradients are referred to by
+    evaluation number (-1: the start point), so no vectors are kept here."""
 
-    # zoom: shrink the bracket until a point satisfies the strong Wolfe conditions
-    insuf_progress = False
-    low, high = (0, 1) if bf[0] <= bf[-1] else (1, 0)
-    while not done and ls_iter < max_ls:
-        if abs(bracket[1] - bracket[0]) * d_norm < tolerance_change:
-            break
-        t = _cubic_interpolate(bracket[0], bf[0], bgtd[0], bracket[1], bf[1], bgtd[1])
+    def __init__(self, t: float, f: float, gtd: float, d_norm: float, max_ls: int, c1: float, c2: float,
+                 tolerance_change: float):
+        self.t, self.f, self.gtd, self.d_norm, self.max_ls = t, f, gtd, d_norm, max_ls
+        self.c1, self.c2, self.tol = c1, c2, tolerance_change
+        self.ev, self.evals, self.ls_iter = -1, 0, 0
+        self.t_prev, self.f_prev, self.g_prev, self.gtd_prev = 0.0, f, -1, gtd
+        self.zooming, self.done, self.insuf_progress = False, False, False
+        self.bracket: List[float] = []
+        self.bf: List[float] = []
+        self.bg: List[int] = []
+        self.bgtd: List[float] = []
+        self.low, self.high = 0, 1
+
+    def tell(self, f_new: float, gtd_new: float) -> bool:
+        if self.evals > 0:
+            self.ls_iter += 1
+        self.ev += 1
+        self.evals += 1
+        t = self.t
+        if self.zooming:
+            lo, hi = self.low, self.high
+            if f_new > (self.f + self.c1 * t * self.gtd) or f_new >= self.bf[lo]:
+                self.bracket[hi], self.bf[hi], self.bg[hi], self.bgtd[hi] = t, f_new, self.ev, gtd_new
+                self.low, self.high = (0, 1) if self.bf[0] <= self.bf[1] else (1, 0)
+            else:
+                if abs(gtd_new) <= -self.c2 * self.gtd:
+                    self.done = True
+                elif gtd_new * (self.bracket[hi] - self.bracket[lo]) >= 0:
+                    self.bracket[hi], self.bf[hi] = self.bracket[lo], self.bf[lo]
+                    self.bg[hi], self.bgtd[hi] = self.bg[lo], self.bgtd[lo]
+                self.bracket[lo], self.bf[lo], self.bg[lo], self.bgtd[lo] = t, f_new, self.ev, gtd_new
+            return self._zoom()
+        if self.ls_iter < self.max_ls:
+            if f_new > (self.f + self.c1 * t * self.gtd) or (self.ls_iter > 1 and f_new >= self.f_prev):
+                self.bracket, self.bf = [self.t_prev, t], [self.f_prev, f_new]
+                self.bg, self.bgtd = [self.g_prev, self.ev], [self.gtd_prev, gtd_new]
+            elif abs(gtd_new) <= -self.c2 * self.gtd:
+                self.bracket, self.bf, self.bg = [t], [f_new], [self.ev]
+                self.done = True
+            elif gtd_new >= 0:
+                self.bracket, self.bf = [self.t_prev, t], [self.f_prev, f_new]
+                self.bg, self.bgtd = [self.g_prev, self.ev], [self.gtd_prev, gtd_new]
+            else:  # extrapolate
+                self.t = _cubic_interpolate(self.t_prev, self.f_prev, self.gtd_prev, t, f_new, gtd_new,
+                                            t + 0.01 * (t - self.t_prev), t * 10)
+                self.t_prev, self.f_prev, self.g_prev, self.gtd_prev = t, f_new, self.ev, gtd_new
+                return False
+        else:
+            self.bracket, self.bf, self.bg = [0.0, t], [self.f, f_new], [-1, self.ev]
+        self.zooming = True
+        self.low, self.high = (0, 1) if self.bf[0] <= self.bf[-1] else (1, 0)
+        return self._zoom()
+
+    def _zoom(self) -> bool:
+        """The zoom loop's head: True when it ends, else the next trial point in ``t``."""
+        if self.done or self.ls_iter >= self.max_ls:
+            return True
+        b0, b1 = self.bracket[0], self.bracket[1]
+        if abs(b1 - b0) * self.d_norm < self.tol:
+            return True
+        t = _cubic_interpolate(b0, self.bf[0], self.bgtd[0], b1, self.bf[1], self.bgtd[1], b0 if b0 <= b1 else b1,
+                               b1 if b0 <= b1 else b0)
         # keep away from the bracket's ends (minFunc's safeguard)
-        b_hi, b_lo = max(bracket), min(bracket)
+        b_hi = b1 if b1 > b0 else b0
+        b_lo = b1 if b1 < b0 else b0
         eps = 0.1 * (b_hi - b_lo)
         if min(b_hi - t, t - b_lo) < eps:
-            if insuf_progress or t >= b_hi or t <= b_lo:
+            if self.insuf_progress or t >= b_hi or t <= b_lo:
                 t = b_hi - eps if abs(t - b_hi) < abs(t - b_lo) else b_lo + eps
-                insuf_progress = False
+                self.insuf_progress = False
             else:
-                insuf_progress = True
+                self.insuf_progress = True
         else:
-            insuf_progress = False
-        f_new, gtd_new = yield t
-        ev += 1
-        evals += 1
-        ls_iter += 1
-        if f_new > (f + c1 * t * gtd) or f_new >= bf[low]:
-            bracket[high], bf[high], bg[high], bgtd[high] = t, f_new, ev, gtd_new
-            low, high = (0, 1) if bf[0] <= bf[1] else (1, 0)
-        else:
-            if abs(gtd_new) <= -c2 * gtd:
-                done = True
-            elif gtd_new * (bracket[high] - bracket[low]) >= 0:
-                bracket[high], bf[high], bg[high], bgtd[high] = bracket[low], bf[low], bg[low], bgtd[low]
-            bracket[low], bf[low], bg[low], bgtd[low] = t, f_new, ev, gtd_new
-    return bracket[low], bf[low], bg[low], evals
+            self.insuf_progress = False
+        self.t = t
+        return False
+
+    def result(self) -> Tuple[float, float, int, int]:
+        """(accepted t, its loss, its evaluation number (-1: the start point), evaluations)."""
+        return self.bracket[self.low], self.bf[self.low], self.bg[self.low], self.evals
 
 
 def _two_loop_fn(G: torch.Tensor, S: torch.Tensor, Y: torch.Tensor, ro: torch.Tensor, H_diag: torch.Tensor,
@@ -155,46 +181,11 @@ _two_loop = script(_two_loop_fn)  # plain above, so that _step_one can call it f
 
 # ---------------------------------------------------------------------------------------
 # One problem (P = 1) with a written-out objective: the same step, scripted end to end.
-# Every tensor op is the one :meth:`BatchedLBFGS.step` runs on its (1, n) rows (so the
-# iterates are the same bits), and the float logic is :func:`_strong_wolfe`'s and
-# :func:`_cubic_interpolate`'s line by line; only the interpreter between them is gone.
+# Every tensor op is the one :meth:`BatchedLBFGS.step` runs on its (1, n) rows and the
+# line search is the same _Wolfe, so the iterates are the same bits; only the interpreter
+# between them is gone.
 # tests/test_lbfgs.py checks the two paths against each other with ==. The helpers are
 # compiled as part of _step_one (which is what @script wraps).
-
-def _cubic_interpolate_s(x1: float, f1: float, g1: float, x2: float, f2: float, g2: float,
-                         lo: float, hi: float) -> float:
-    """:func:`_cubic_interpolate` with its exceptions as explicit tests (a zero
-    denominator, ``d1 ** 2`` overflowing) and ``min``/``max`` spelt out as Python's."""
-    if x1 - x2 != 0.0:
-        d1 = g1 + g2 - 3 * (f1 - f2) / (x1 - x2)
-        sq = d1 ** 2.0
-        if not (math.isinf(sq) and math.isfinite(d1)):
-            d2_square = sq - g1 * g2
-            if d2_square >= 0:
-                d2 = math.sqrt(d2_square)
-                ok = True
-                min_pos = 0.0
-                if x1 <= x2:
-                    den = g2 - g1 + 2 * d2
-                    if den != 0.0:
-                        min_pos = x2 - (x2 - x1) * ((g2 + d2 - d1) / den)
-                    else:
-                        ok = False
-                else:
-                    den = g1 - g2 + 2 * d2
-                    if den != 0.0:
-                        min_pos = x1 - (x1 - x2) * ((g1 + d2 - d1) / den)
-                    else:
-                        ok = False
-                if ok and math.isfinite(min_pos):
-                    r = min_pos
-                    if lo > r:
-                        r = lo
-                    if hi < r:
-                        r = hi
-                    return r
-    return (lo + hi) / 2.0
-
 
 def _evaluate_s(obj: Objective, X: torch.Tensor, Fs: List[torch.Tensor], Gs: List[torch.Tensor]):
     """Evaluate at X, keep the result, stop on a non-finite loss or gradient (the
@@ -206,89 +197,6 @@ def _evaluate_s(obj: Objective, X: torch.Tensor, Fs: List[torch.Tensor], Gs: Lis
         raise RuntimeError("non-finite gradient")
     Fs.append(F)
     Gs.append(G)
-
-
-def _strong_wolfe_s(obj: Objective, x_init: torch.Tensor, d: torch.Tensor, t: float, f: float, gtd: float,
-                    d_norm: float, max_ls: int, c1: float, c2: float, tolerance_change: float,
-                    Fs: List[torch.Tensor], Gs: List[torch.Tensor]) -> Tuple[float, int, int]:
-    """:func:`_strong_wolfe` driving ``obj`` itself; Fs, Gs hold the start point and get
-    each evaluation appended (evaluation k at index k + 1). Returns (t, number of the
-    accepted evaluation (-1: the start point), evaluations used)."""
-    tv = torch.full([1], t, dtype=x_init.dtype)
-    _evaluate_s(obj, x_init + tv[:, None] * d, Fs, Gs)
-    f_new = float(Fs[-1][0])
-    gtd_new = float((Gs[-1] * d).sum(1)[0])
-    ev = 0
-    evals = 1
-    t_prev, f_prev, g_prev, gtd_prev = 0.0, f, -1, gtd
-    done = False
-    ls_iter = 0
-    bracket: List[float] = []
-    bf: List[float] = []
-    bg: List[int] = []
-    bgtd: List[float] = []
-    while ls_iter < max_ls:
-        if f_new > (f + c1 * t * gtd) or (ls_iter > 1 and f_new >= f_prev):
-            bracket, bf, bg, bgtd = [t_prev, t], [f_prev, f_new], [g_prev, ev], [gtd_prev, gtd_new]
-            break
-        if abs(gtd_new) <= -c2 * gtd:
-            bracket, bf, bg = [t], [f_new], [ev]
-            done = True
-            break
-        if gtd_new >= 0:
-            bracket, bf, bg, bgtd = [t_prev, t], [f_prev, f_new], [g_prev, ev], [gtd_prev, gtd_new]
-            break
-        min_step = t + 0.01 * (t - t_prev)
-        max_step = t * 10
-        tmp = t
-        t = _cubic_interpolate_s(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, min_step, max_step)
-        t_prev, f_prev, g_prev, gtd_prev = tmp, f_new, ev, gtd_new
-        tv = torch.full([1], t, dtype=x_init.dtype)
-        _evaluate_s(obj, x_init + tv[:, None] * d, Fs, Gs)
-        f_new = float(Fs[-1][0])
-        gtd_new = float((Gs[-1] * d).sum(1)[0])
-        ev += 1
-        evals += 1
-        ls_iter += 1
-    if ls_iter == max_ls:
-        bracket, bf, bg = [0.0, t], [f, f_new], [-1, ev]
-
-    insuf_progress = False
-    low, high = (0, 1) if bf[0] <= bf[-1] else (1, 0)
-    while not done and ls_iter < max_ls:
-        if abs(bracket[1] - bracket[0]) * d_norm < tolerance_change:
-            break
-        b0, b1 = bracket[0], bracket[1]
-        t = _cubic_interpolate_s(b0, bf[0], bgtd[0], b1, bf[1], bgtd[1], b0 if b0 <= b1 else b1,
-                                 b1 if b0 <= b1 else b0)
-        b_hi = b1 if b1 > b0 else b0
-        b_lo = b1 if b1 < b0 else b0
-        eps = 0.1 * (b_hi - b_lo)
-        if min(b_hi - t, t - b_lo) < eps:
-            if insuf_progress or t >= b_hi or t <= b_lo:
-                t = b_hi - eps if abs(t - b_hi) < abs(t - b_lo) else b_lo + eps
-                insuf_progress = False
-            else:
-                insuf_progress = True
-        else:
-            insuf_progress = False
-        tv = torch.full([1], t, dtype=x_init.dtype)
-        _evaluate_s(obj, x_init + tv[:, None] * d, Fs, Gs)
-        f_new = float(Fs[-1][0])
-        gtd_new = float((Gs[-1] * d).sum(1)[0])
-        ev += 1
-        evals += 1
-        ls_iter += 1
-        if f_new > (f + c1 * t * gtd) or f_new >= bf[low]:
-            bracket[high], bf[high], bg[high], bgtd[high] = t, f_new, ev, gtd_new
-            low, high = (0, 1) if bf[0] <= bf[1] else (1, 0)
-        else:
-            if abs(gtd_new) <= -c2 * gtd:
-                done = True
-            elif gtd_new * (bracket[high] - bracket[low]) >= 0:
-                bracket[high], bf[high], bg[high], bgtd[high] = bracket[low], bf[low], bg[low], bgtd[low]
-            bracket[low], bf[low], bg[low], bgtd[low] = t, f_new, ev, gtd_new
-    return bracket[low], bg[low], evals
 
 
 @script
@@ -338,9 +246,14 @@ def _step_one(obj: Objective, X: torch.Tensor, st: Dict[str, torch.Tensor], lr: 
         x_init = X
         Fs = [f]
         Gs = [G]
-        t, pick, evals = _strong_wolfe_s(obj, x_init, d, float(t0[0]), float(f[0]), float(gtd[0]),
-                                         float(d.abs().amax(1)[0]), max_eval - current_evals, 1e-4, 0.9,
-                                         tol_change, Fs, Gs)
+        ls = _Wolfe(float(t0[0]), float(f[0]), float(gtd[0]), float(d.abs().amax(1)[0]), max_eval - current_evals,
+                    1e-4, 0.9, tol_change)
+        over = False
+        while not over:  # evaluation k lands at Fs[k + 1]
+            tv = torch.full([1], ls.t, dtype=X.dtype)
+            _evaluate_s(obj, x_init + tv[:, None] * d, Fs, Gs)
+            over = ls.tell(float(Fs[-1][0]), float((Gs[-1] * d).sum(1)[0]))
+        t, _, pick, evals = ls.result()
         t_acc = torch.full_like(f, t)
         current_evals += evals
         st["func_evals"] += evals
@@ -499,12 +412,12 @@ class BatchedLBFGS:
             x_init = X
             d_norm = d.abs().amax(1).tolist()
             f_l, gtd_l, t0_l = f.tolist(), gtd.tolist(), t0.tolist()
-            gens, req = {}, {}
+            searches, req = {}, {}
             for i in range(P):
                 if active[i]:
-                    gens[i] = _strong_wolfe(t0_l[i], f_l[i], gtd_l[i], d_norm[i], max_eval - current_evals[i],
-                                            tolerance_change=tol_change)
-                    req[i] = next(gens[i])
+                    searches[i] = _Wolfe(t0_l[i], f_l[i], gtd_l[i], d_norm[i], max_eval - current_evals[i],
+                                         1e-4, 0.9, tol_change)
+                    req[i] = searches[i].t
             rounds_f, rounds_g, done = [], [], {}
             while req:
                 tv = torch.zeros_like(f)
@@ -519,10 +432,10 @@ class BatchedLBFGS:
                 fe, ge = Fe.tolist(), (Ge * d).sum(1).tolist()
                 nxt = {}
                 for i in req:
-                    try:
-                        nxt[i] = gens[i].send((fe[i], ge[i]))
-                    except StopIteration as e:
-                        done[i] = e.value
+                    if searches[i].tell(fe[i], ge[i]):
+                        done[i] = searches[i].result()
+                    else:
+                        nxt[i] = searches[i].t
                 req = nxt
             # ---- take the accepted points
             t_acc = st["t"].clone()

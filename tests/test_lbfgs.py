@@ -157,18 +157,21 @@ def test_scripted_step_stops_at_a_non_finite_loss():
         BatchedLBFGS([torch.zeros(2, 3)], batched=True).step_objective(None)
 
 
-def test_scripted_cubic_interpolation_matches_the_python_one():
-    from mobile_nn.lbfgs import _cubic_interpolate, _cubic_interpolate_s
+def test_cubic_interpolation_is_torchs_with_a_midpoint_for_degenerate_cubics():
+    from torch.optim.lbfgs import _cubic_interpolate as theirs
+
+    from mobile_nn.lbfgs import _cubic_interpolate
     from mobile_nn.models.base import script
 
-    scripted = script(_cubic_interpolate_s)  # as _step_one compiles it
+    ours = script(_cubic_interpolate)  # as the line search (a TorchScript class) runs it
     g = torch.Generator().manual_seed(0)
-    cases = [(0.0, 1.0, -1.0, 1.0, 0.5, 0.2), (1.0, 1.0, -1.0, 1.0, 0.5, 0.2),  # x1 == x2
-             (0.0, 1.0, -1.0, 1.0, 1.0, -1.0), (0.0, 0.0, 1e200, 1.0, 0.0, 1e200),  # overflow
-             (0.0, 1.0, 1.0, 1.0, 1.0, 1.0), (2.0, 1.0, -3.0, 0.5, 2.0, 1.0)]
-    cases += [tuple((torch.randn(6, generator=g, dtype=torch.float64) * 3).tolist()) for _ in range(200)]
-    for x1, f1, g1, x2, f2, g2 in cases:
-        for bounds in (None, (min(x1, x2) - 1.0, max(x1, x2) + 2.0)):
-            lo, hi = bounds if bounds is not None else ((x1, x2) if x1 <= x2 else (x2, x1))
-            want = _cubic_interpolate(x1, f1, g1, x2, f2, g2, bounds=bounds)
-            assert scripted(x1, f1, g1, x2, f2, g2, lo, hi) == want
+    for _ in range(300):
+        x1, f1, g1, x2, f2, g2 = (torch.randn(6, generator=g, dtype=torch.float64) * 3).tolist()
+        lo, hi = (x1, x2) if x1 <= x2 else (x2, x1)
+        want = theirs(*(torch.tensor(v, dtype=torch.float64) for v in (x1, f1, g1, x2, f2, g2)))
+        assert ours(x1, f1, g1, x2, f2, g2, lo, hi) == pytest.approx(float(want), rel=1e-12, abs=1e-12)
+        assert lo - 1.0 <= ours(x1, f1, g1, x2, f2, g2, lo - 1.0, lo - 0.5) <= lo - 0.5  # within the bounds
+    # coincident points, a zero denominator, d1 ** 2 overflowing: the midpoint of the bounds
+    for args in [(1.0, 1.0, -1.0, 1.0, 0.5, 0.2), (0.0, 0.0, 1e200, 1.0, 0.0, 1e200),
+                 (0.0, 1.0, 0.0, 1.0, 1.0, 0.0)]:
+        assert ours(*args, -2.0, 4.0) == 1.0
