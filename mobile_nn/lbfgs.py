@@ -41,12 +41,14 @@ def _cubic_interpolate(x1: float, f1: float, g1: float, x2: float, f2: float, g2
                        hi: float) -> float:
     """Minimiser of the cubic through (x1, f1, g1), (x2, f2, g2), clamped to [lo, hi];
     the midpoint when the cubic is degenerate (coincident points, no real minimiser, an
-    overflow), as torch's ``_cubic_interpolate`` ends up doing."""
+    overflow), as torch's ``_cubic_interpolate`` ends up doing. Runs as Python (the
+    population's lockstep search) and as TorchScript (the scripted step), so it has no
+    operation that raises in one and not in the other."""
     if x1 - x2 != 0.0:
         d1 = g1 + g2 - 3 * (f1 - f2) / (x1 - x2)
-        sq = d1 ** 2.0
-        if not (math.isinf(sq) and math.isfinite(d1)):
-            d2_square = sq - g1 * g2
+        # d1 ** 2 would overflow (Python raises there, TorchScript gives inf): the midpoint
+        if not abs(d1) > 1.3407807929942596e154:  # sqrt(sys.float_info.max)
+            d2_square = d1 ** 2.0 - g1 * g2
             if d2_square >= 0:
                 d2 = math.sqrt(d2_square)
                 den = g2 - g1 + 2 * d2 if x1 <= x2 else g1 - g2 + 2 * d2

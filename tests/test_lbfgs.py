@@ -173,5 +173,6 @@ def test_cubic_interpolation_is_torchs_with_a_midpoint_for_degenerate_cubics():
         assert lo - 1.0 <= ours(x1, f1, g1, x2, f2, g2, lo - 1.0, lo - 0.5) <= lo - 0.5  # within the bounds
     # coincident points, a zero denominator, d1 ** 2 overflowing: the midpoint of the bounds
     for args in [(1.0, 1.0, -1.0, 1.0, 0.5, 0.2), (0.0, 0.0, 1e200, 1.0, 0.0, 1e200),
-                 (0.0, 1.0, 0.0, 1.0, 1.0, 0.0)]:
+                 (0.0, 1.0, 0.0, 1.0, 1.0, 0.0), (0.0, 0.0, float("inf"), 1.0, 0.0, 1.0)]:
         assert ours(*args, -2.0, 4.0) == 1.0
+        assert _cubic_interpolate(*args, -2.0, 4.0) == 1.0  # the population's search runs it as Python
