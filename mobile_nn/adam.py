@@ -1,11 +1,7 @@
-"""Adam as torch.optim.Adam(foreach=True) computes it, without torch.optim.
-
-Constructing any ``torch.optim.Optimizer`` in torch 2.13 imports ``torch._dynamo`` (its
-``add_param_group`` is wrapped in ``torch._disable_dynamo``), about one second of a run
-whose whole training takes a few. This class issues the same ``torch._foreach_*`` calls
-in the same order, so its iterates are torch's bit for bit (``tests/test_optim.py``
-checks it against ``torch.optim.Adam``), with the plain interface the trainers use:
-``param_groups[0]["lr"]``, ``zero_grad``, ``step``, ``state_dict``, ``load_state_dict``.
+"""Adam as torch.optim.Adam(foreach=True) computes it, without torch.optim (see
+:mod:`mobile_nn.optimizer`): the same ``torch._foreach_*`` calls in the same order, so its
+iterates are torch's bit for bit (``tests/test_optim.py`` checks it against
+``torch.optim.Adam``).
 """
 from __future__ import annotations
 
@@ -13,10 +9,12 @@ from typing import Sequence
 
 import torch
 
+from .optimizer import TensorOptimizer
+
 __all__ = ["Adam"]
 
 
-class Adam:
+class Adam(TensorOptimizer):
     """Adam (Kingma and Ba), no weight decay or amsgrad, as torch's foreach path.
 
     Args:
@@ -27,18 +25,11 @@ class Adam:
     """
 
     def __init__(self, params: Sequence[torch.Tensor], lr: float = 1e-3, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.params = list(params)
+        super().__init__(params)
         self.param_groups = [{"lr": float(lr), "betas": tuple(float(b) for b in betas), "eps": float(eps)}]
         self.exp_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
         self.steps = [torch.tensor(0.0) for _ in self.params]
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        for p in self.params:
-            if set_to_none:
-                p.grad = None
-            elif p.grad is not None:
-                p.grad.zero_()
 
     @torch.no_grad()
     def step(self) -> None:

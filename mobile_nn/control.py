@@ -19,6 +19,7 @@ from .errors import Diverged
 from .identification import StageResult, pose_sq_error
 from .models.base import Controller, Predictor, script
 from .optim import StageConfig, check_finite, lr_at, make_optimizer
+from .sgd import SGD
 from .robot import Unicycle, robot_frame_error
 from .trajectories import Reference
 
@@ -614,7 +615,7 @@ def _fast_online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n, 
     e = predictor
     if not (_fusable(controller) and jacobian == "predictor" and type(e) is ModifiedElman
             and e.act_name == "bipolar" and e.features_kind == "pose" and e.target == "increment"
-            and type(plant) is Unicycle and type(opt) is torch.optim.SGD and qr1.dim() == 2
+            and type(plant) is Unicycle and isinstance(opt, SGD) and qr1.dim() == 2
             and q0.dim() <= 2 and all(p.requires_grad for p in controller.parameters())):
         return None
     from .identification import _plain_sgd

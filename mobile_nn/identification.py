@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from .errors import Diverged
 from .models.base import Predictor
 from .optim import StageConfig, check_finite, lr_at, make_optimizer
+from .sgd import SGD
 from .robot import wrap_angle
 from .signals import ExcitationData
 
@@ -183,7 +184,7 @@ def _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep) -> flo
     """The paper's rule: one gradient step after every pattern, state carried forward."""
     S, T = data.u.shape[0], data.u.shape[-2]
     fast = getattr(predictor, "fast_sgd_epoch", None)
-    if fast is not None and type(opt) is torch.optim.SGD and data.u.dim() == 3 and _plain_sgd(opt):
+    if fast is not None and isinstance(opt, SGD) and data.u.dim() == 3 and _plain_sgd(opt):
         # written-out gradients, no autograd graph per pattern (same rule, ~20x faster)
         out = fast(data.u, data.q, opt.param_groups[0]["lr"], parallel)
         if out is not None:

@@ -11,8 +11,10 @@ all vector work is row-wise (``(a * b).sum(-1)``, never a dot over the batch), a
 per-member line-search logic runs on Python floats.
 
 With ``batched=False`` the parameters have no member dimension and this is a plain
-single-problem L-BFGS (P = 1), which is what a single training run uses, so a population
-member and the single run with its seed take the same path.
+single-problem L-BFGS (P = 1). A single run whose loss is written out as a TorchScript
+:class:`Objective` takes :meth:`BatchedLBFGS.step_objective`: the same step with the same
+line search (:class:`_Wolfe`), compiled end to end, so its iterates are bit for bit those
+of :meth:`BatchedLBFGS.step`, and those of the population member with its seed.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from typing import Callable, Dict, List, Sequence, Tuple
 import torch
 
 from .models.base import script, script_class
+from .optimizer import TensorOptimizer
 
 __all__ = ["BatchedLBFGS", "Objective"]
 
@@ -270,7 +273,7 @@ def _step_one(obj: Objective, X: torch.Tensor, st: Dict[str, torch.Tensor], lr: 
     return orig_f, X, st
 
 
-class BatchedLBFGS:
+class BatchedLBFGS(TensorOptimizer):
     """L-BFGS (strong-Wolfe line search) for P independent problems at once.
 
     Args:
@@ -292,7 +295,7 @@ class BatchedLBFGS:
     def __init__(self, params: Sequence[torch.Tensor], lr: float = 1.0, max_iter: int = 20,
                  max_eval: int | None = None, tolerance_grad: float = 1e-7,
                  tolerance_change: float = 1e-9, history_size: int = 20, batched: bool = False):
-        self.params = list(params)
+        super().__init__(params)
         if not self.params:
             raise ValueError("BatchedLBFGS needs at least one parameter")
         self.batched = bool(batched)
@@ -322,13 +325,6 @@ class BatchedLBFGS:
             k = p.numel() // self.P
             p.copy_(X[:, o:o + k].reshape(p.shape))
             o += k
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        for p in self.params:
-            if set_to_none:
-                p.grad = None
-            elif p.grad is not None:
-                p.grad.zero_()
 
     # ------------------------------------------------------------------ state
     def _init_state(self, like: torch.Tensor) -> dict:

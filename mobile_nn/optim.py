@@ -9,6 +9,7 @@ import torch
 from .adam import Adam
 from .errors import Diverged
 from .lbfgs import BatchedLBFGS
+from .sgd import SGD
 
 __all__ = ["StageConfig", "make_optimizer", "lr_at", "check_finite"]
 
@@ -87,7 +88,7 @@ def make_optimizer(params, cfg: StageConfig, batched: bool = False):
         # their own line search (mobile_nn/lbfgs.py); a single run takes the same code
         return BatchedLBFGS(params, lr=cfg.lr, max_iter=cfg.updates_per_epoch, history_size=20,
                             batched=batched)
-    return torch.optim.SGD(params, lr=cfg.lr)
+    return SGD(params, lr=cfg.lr)  # torch.optim.SGD's rule, without its torch._dynamo import
 
 
 def lr_at(cfg: StageConfig, epoch: int) -> float:

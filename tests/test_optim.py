@@ -1,10 +1,11 @@
-"""The project's Adam is torch.optim.Adam(foreach=True), bit for bit."""
+"""The project's Adam and SGD are torch.optim.Adam(foreach=True) and torch.optim.SGD, bit for bit."""
 import math
 
 import torch
 
 from mobile_nn.adam import Adam
 from mobile_nn.optim import StageConfig, make_optimizer
+from mobile_nn.sgd import SGD
 
 
 def _run(make, steps=200, split=None):
@@ -41,4 +42,29 @@ def test_adam_state_dict_resume_is_exact():
 def test_make_optimizer_kinds():
     p = [torch.zeros(3, requires_grad=True)]
     assert isinstance(make_optimizer(p, StageConfig(optimizer="adam")), Adam)
-    assert type(make_optimizer(p, StageConfig(optimizer="sgd"))) is torch.optim.SGD
+    assert isinstance(make_optimizer(p, StageConfig(optimizer="sgd")), SGD)
+
+
+def test_sgd_is_torchs_bit_for_bit_and_resumes():
+    # the paper's rule: torch.optim.SGD's CPU path (p.add_(grad, alpha=-lr)), on a
+    # non-convex problem where any rounding difference would grow
+    def run(make, steps=60, split=None):
+        g = torch.Generator().manual_seed(0)
+        X = torch.randn(50, 4, generator=g, dtype=torch.float64)
+        W = [(0.5 * torch.randn(5, 4, generator=g, dtype=torch.float64)).requires_grad_(),
+             (0.5 * torch.randn(2, 5, generator=g, dtype=torch.float64)).requires_grad_()]
+        opt = make(W)
+        for k in range(steps):
+            if split is not None and k == split:
+                sd = opt.state_dict()
+                opt = make(W)
+                opt.load_state_dict(sd)
+            opt.param_groups[0]["lr"] = 0.1 * (1 + k % 3)  # a schedule, as the trainers set it
+            opt.zero_grad()
+            (torch.tanh(X @ W[0].mT) @ W[1].mT).sin().sum().backward()
+            opt.step()
+        return W
+    ours = run(lambda W: SGD(W, lr=0.1))
+    theirs = run(lambda W: torch.optim.SGD(W, lr=0.1))
+    assert all(torch.equal(a, b) for a, b in zip(ours, theirs))
+    assert all(torch.equal(a, b) for a, b in zip(ours, run(lambda W: SGD(W, lr=0.1), split=23)))
