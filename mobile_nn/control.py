@@ -19,8 +19,8 @@ from .errors import Diverged
 from .identification import StageResult, pose_sq_error
 from .models.base import Controller, Predictor, script
 from .optim import StageConfig, check_finite, lr_at, make_optimizer
-from .sgd import SGD
 from .robot import Unicycle, robot_frame_error
+from .sgd import SGD
 from .trajectories import Reference
 
 __all__ = ["Rollout", "closed_loop", "train_controller", "model_loss", "FRAMES", "JACOBIANS"]

@@ -18,8 +18,8 @@ from tqdm.auto import tqdm
 from .errors import Diverged
 from .models.base import Predictor
 from .optim import StageConfig, check_finite, lr_at, make_optimizer
-from .sgd import SGD
 from .robot import wrap_angle
+from .sgd import SGD
 from .signals import ExcitationData
 
 __all__ = ["pose_sq_error", "predictor_mse", "train_predictor", "StageResult"]
@@ -66,6 +66,7 @@ class StageResult:
                 self.best_state = copy.deepcopy(module.state_dict())
 
 
+# False: L-BFGS through the Python closure even where a scripted step exists (tests compare)
 SCRIPTED_LBFGS = True
 
 

@@ -85,7 +85,7 @@ def make_optimizer(params, cfg: StageConfig, batched: bool = False):
         return Adam(params, lr=cfg.lr)
     if cfg.optimizer == "lbfgs":
         # torch.optim.LBFGS's algorithm, re-written so that a population's members each get
-        # their own line search (mobile_nn/lbfgs.py); a single run takes the same code
+        # their own line search (mobile_nn/lbfgs.py); a single run takes the same class
         return BatchedLBFGS(params, lr=cfg.lr, max_iter=cfg.updates_per_epoch, history_size=20,
                             batched=batched)
     return SGD(params, lr=cfg.lr)  # torch.optim.SGD's rule, without its torch._dynamo import
