@@ -2,11 +2,13 @@
 ``population=1`` (fresh processes, interleaved), target ratio <= 4 for N = 64.
 
     python benchmarks/population_scaling.py [--population 64] [--experiment smoke]
-                                            [--repeats 5] [--quick] [--out <json>]
+                                            [--repeats 5] [--threads 1] [--quick] [--out <json>]
 
 Both sides run ``experiment=<experiment> figures=false progress=false``; ``--experiment
 default`` uses the default config (64 full runs: ~10+ minutes per repeat on 2 cores).
 Also checks that the population's member 0 has the population=1 run's tracking.mse.
+``--threads N``: the population side runs with ``threads=N`` (its stacked tensors are big
+enough for torch's intra-op threads; a single run's are not, so population=1 keeps 1).
 --quick: population=2, one repeat.
 """
 from __future__ import annotations
@@ -28,12 +30,19 @@ def main(argv=None) -> dict:
     ap.add_argument("--population", type=int, default=64)
     ap.add_argument("--experiment", default="smoke")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads of the population side (population=1 keeps 1, its fastest)")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    if a.threads < 1:
+        ap.error("--threads must be >= 1")
     N = 2 if a.quick else a.population
     reps = 1 if a.quick else a.repeats
     ov = ([] if a.experiment == "default" else [f"experiment={a.experiment}"]) + ["figures=false"]
+    def pop_ov(n: int) -> list[str]:
+        return [f"population={n}"] + ([f"threads={a.threads}"] if n > 1 and a.threads != 1 else [])
+
     info = machine()
     raw = {"population_1": [], f"population_{N}": []}
     mse = {}
@@ -41,7 +50,7 @@ def main(argv=None) -> dict:
         for r in range(reps):
             for n in ((1, N) if r % 2 == 0 else (N, 1)):
                 run = Path(tmp) / f"p{n}_{r}"
-                dt, _ = run_timed(train_cmd(run, *ov, f"population={n}"))
+                dt, _ = run_timed(train_cmd(run, *ov, *pop_ov(n)))
                 raw[f"population_{n}"].append(dt)
                 mse[n] = json.loads((run / "metrics.json").read_text())["tracking.mse"]
     med = {k: median(v) for k, v in raw.items()}
@@ -50,8 +59,8 @@ def main(argv=None) -> dict:
            "meets": bool(ratio <= TARGET), "population": N, "experiment": a.experiment,
            "per_member_s": (med[f"population_{N}"] - med["population_1"]) / max(N - 1, 1),
            "raw_s": raw, "median_s": med, "member0_matches_single": bool(mse[1] == mse[N]),
-           "repeats": reps, "quick": a.quick,
-           "commands": {k: " ".join(["python", "scripts/train.py", "progress=false", *ov, f"population={n}"])
+           "repeats": reps, "quick": a.quick, "threads": a.threads,
+           "commands": {k: " ".join(["python", "scripts/train.py", "progress=false", *ov, *pop_ov(n)])
                         for k, n in (("population_1", 1), (f"population_{N}", N))},
            "machine": info}
     path = write_result("population_scaling", res, a.out)

@@ -43,6 +43,23 @@ def test_members_equal_single_runs(runs):
             assert got[k] == v, k
 
 
+def test_two_threads_give_the_same_members(tmp_path):
+    # a population's stacked tensors are big enough for torch's intra-op threads (~1.5x
+    # with the default config; the default data sizes are used here so that they are:
+    # 2 members x 2500 patterns x 6 hidden units is above torch's grain); its reductions
+    # stay row-wise per member, so the members are still the one-thread single runs
+    cfg = ["experiment=smoke", "figures=false", "excitation.n_sequences=20", "excitation.n_patterns=125",
+           "excitation.batch=20000", "controller.epochs=4"]
+    r = run_train(tmp_path / "pop", *cfg, "population=2", "seed=7", "threads=2")
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
+    for row, s in zip(m["population.per_seed"], (7, 8)):
+        r = run_train(tmp_path / f"single_{s}", *cfg, f"seed={s}")
+        assert r.returncode == 0, r.stderr[-3000:]
+        single = json.loads((tmp_path / f"single_{s}" / "metrics.json").read_text())
+        assert _numeric(row) == _numeric(single)
+
+
 def test_summary_keys(runs):
     _, m, singles = runs
     track = [k for k in singles[4] if k.startswith("tracking.") and isinstance(singles[4][k], float)]
