@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from .errors import Diverged
 from .identification import StageResult, pose_sq_error
 from .models.base import Controller, Predictor, script
+from .models.mlp import error_features
 from .optim import StageConfig, check_finite, lr_at, make_optimizer
 from .robot import Unicycle, robot_frame_error
 from .sgd import SGD
@@ -69,19 +70,8 @@ def _mlp_unicycle_loop(q0: torch.Tensor, qr1: torch.Tensor, dr: torch.Tensor, V:
     ups: list[torch.Tensor] = []
     Vt, Wt = V.mT, W.mT
     B = V.shape[0]
-    two_pi = 2.0 * math.pi
     for k in range(qr1.shape[-2]):
-        # MLPController.features
-        un = (u_prev - u_c) / u_s
-        th = q[..., 2:3]
-        c, s = torch.cos(th), torch.sin(th)
-        d1 = qr1[..., k, :] - q
-        d = torch.cat((d1, dr[..., k, :].expand_as(d1)), dim=-1)
-        x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
-        t1 = t[..., :1]
-        t = torch.cat((t1 - two_pi * torch.round(t1 / two_pi), t[..., 1:]), dim=-1)
-        e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
-        z = torch.cat((e / d_scale2, un), dim=-1)
+        z = error_features(q, qr1[..., k, :], dr[..., k, :], (u_prev - u_c) / u_s, d_scale2)  # .features
         # MLPController.forward (bipolar = tanh(0.5 x))
         zv = (z.reshape(B, -1, z.shape[-1]) @ Vt).reshape(z.shape[:-1] + [Vt.shape[-1]])
         hc = torch.tanh(0.5 * (zv - Vb))
@@ -127,16 +117,7 @@ def _chunk_loss_grad(q_m: torch.Tensor, up: torch.Tensor, hco_prev: torch.Tensor
     Returns (loss, the one-step predictions q_m(k+1), dV, dVb, dW, dWb)."""
     two_pi = 2.0 * math.pi
     # ---- forward: MLPController.features (error inputs)
-    un = (up - u_c) / u_s
-    th = q_m[..., 2:3]
-    c, s = torch.cos(th), torch.sin(th)
-    d1 = r1 - q_m
-    d = torch.cat((d1, (r2 - r1).expand_as(d1)), dim=-1)
-    x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
-    t1 = t[..., :1]
-    t = torch.cat((t1 - two_pi * torch.round(t1 / two_pi), t[..., 1:]), dim=-1)
-    e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
-    z = torch.cat((e / d_scale2, un), dim=-1)
+    z = error_features(q_m, r1, r2 - r1, (up - u_c) / u_s, d_scale2)
     # MLPController.forward (mm1: batch-of-one bmm)
     nz, nh = z.shape[-1], V.shape[0]
     a1 = (z.reshape(1, -1, nz) @ V.mT.unsqueeze(0)).reshape(z.shape[:-1] + [nh])
@@ -314,35 +295,30 @@ def train_controller(controller: Controller, predictor: Predictor | None, plant:
                 q_m = ro.q[..., idx, :]
                 up = ro.u_prev[..., idx, :]
                 st = None if state is None else tuple(s[..., idx, :] for s in state)
+                opt.zero_grad(set_to_none=True)
                 if written:  # autograd's gradient, written out and scripted
                     c, p = controller, predictor
                     with torch.no_grad():
-                        loss, q_m, *grads = _chunk_loss_grad(
+                        loss, q_first, *grads = _chunk_loss_grad(
                             q_m, up, st[0], st[1], qe[..., idx + 1, :], qe[..., idx + 2, :], c.V, c.Vb, c.W,
                             c.Wb, c.u_centre, c.u_scale, c.d_scale2, p.alpha, p.beta, p.u_centre, p.u_scale,
                             p.q_centre, p.q_scale, p.VH, p.VC, p.Vb, p.W, p.Wb, p.d_scale)
-                    opt.zero_grad(set_to_none=True)
                     for w, gr in zip(params, grads):
                         w.grad = gr
-                    check_finite(loss, params, stage, ep)
-                    opt.step()
-                    model_sq += float(pose_sq_error(qr1[..., idx, :], q_m).sum())
-                    continue
-                loss = 0.0
-                for j in range(horizon):
-                    r1, r2 = qe[..., idx + 1 + j, :], qe[..., idx + 2 + j, :]
-                    u = controller(controller.features(q_m, r1, r2, up))
-                    q_m, st = _predict(predictor, plant, jacobian, u, q_m, st)
-                    loss = loss + model_loss(r1, q_m, frame).mean()
-                    if j == 0:
-                        q_first = q_m
-                    up = u
-                q_m = q_first
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
+                else:
+                    loss = 0.0
+                    for j in range(horizon):
+                        r1, r2 = qe[..., idx + 1 + j, :], qe[..., idx + 2 + j, :]
+                        u = controller(controller.features(q_m, r1, r2, up))
+                        q_m, st = _predict(predictor, plant, jacobian, u, q_m, st)
+                        loss = loss + model_loss(r1, q_m, frame).mean()
+                        if j == 0:
+                            q_first = q_m
+                        up = u
+                    loss.backward()
                 check_finite(loss, params, stage, ep)
                 opt.step()
-                model_sq += float(pose_sq_error(qr1[..., idx, :], q_m.detach()).sum())
+                model_sq += float(pose_sq_error(qr1[..., idx, :], q_first.detach()).sum())
             model_mse = model_sq / (n * max(1, ro.q[..., 0, 0].numel()))
         else:
             mse, model_mse = _online_epoch(controller, predictor, plant, jacobian, qr1, qr2, q0, n,

@@ -77,6 +77,42 @@ def _scaled_loss(predictor: Predictor, q_true, q_pred):
     return 0.5 * (e ** 2).sum(-1)
 
 
+def loss_closure(model, params, u, q_in, state, q_t, written: bool, members: int | None = None):
+    """The batched loss of ``model``'s current weights for fixed inputs, as a function that
+    leaves the gradient in .grad and returns the loss (per member, (P,), for a stack of
+    ``members`` = P): written out when ``written`` and the model has it (its inputs
+    prepared once here, for every evaluation of an L-BFGS step), else autograd."""
+    prep = model.loss_inputs(u, q_in, state, q_t) if written else None
+
+    def f():
+        if prep is None:
+            q_hat, _ = model.step(u, q_in, state)
+            loss = _scaled_loss(model, q_t, q_hat)
+            if members is None:
+                loss = loss.mean()
+                loss.backward()
+            else:  # members share no weights: the sum's gradient is each member's own
+                loss = loss.reshape(members, -1).mean(-1)
+                loss.sum().backward()
+            return loss
+        with torch.no_grad():  # written out: recording an autograd graph would only cost
+            loss, grads = model.loss_and_grad_from(prep)
+        for p, g in zip(params, grads):
+            p.grad = g
+        return loss
+    return f
+
+
+def chunk_updates(opt, loss_fn, u, q_in, state, q_t, n_chunks: int, check: Callable) -> None:
+    """One optimiser step per consecutive slice of the time axis (``n_chunks`` per epoch),
+    each on ``loss_fn(...)``'s gradient after ``check(loss)``."""
+    for idx in torch.arange(u.shape[-2]).tensor_split(n_chunks):
+        opt.zero_grad(set_to_none=True)
+        loss = loss_fn(u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state), q_t[..., idx, :])()
+        check(loss)
+        opt.step()
+
+
 def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig, parallel: bool,
                     stage: str, log: Callable[[str, float, int], None] | None = None,
                     progress: bool = True, checkpoint=None) -> StageResult:
@@ -105,23 +141,7 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
     scripted_lbfgs = SCRIPTED_LBFGS and written and hasattr(predictor, "objective_from")
 
     def loss_fn(u, q_in, state, q_t):
-        """The batched loss of the current weights for fixed inputs, as a function that
-        leaves the gradient in .grad: written out when the model has it (its inputs
-        prepared once, for every evaluation of an L-BFGS step), else autograd."""
-        prep = predictor.loss_inputs(u, q_in, state, q_t) if written else None
-
-        def f():
-            if prep is None:
-                q_hat, _ = predictor.step(u, q_in, state)
-                loss = _scaled_loss(predictor, q_t, q_hat).mean()
-                loss.backward()
-                return loss
-            with torch.no_grad():  # written out: recording an autograd graph would only cost
-                loss, grads = predictor.loss_and_grad_from(prep)
-            for p, g in zip(params, grads):
-                p.grad = g
-            return loss
-        return f
+        return loss_closure(predictor, params, u, q_in, state, q_t, written)
 
     start = checkpoint.restore(predictor, opt, res) if checkpoint is not None else 0
     bar = tqdm(range(start, cfg.epochs), desc=f"predictor/{stage}", disable=not progress, leave=False,
@@ -134,7 +154,6 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                                                           parallel=parallel)
             mse = float(pose_sq_error(q_target, pred).mean())
             res.record(mse, ep, predictor, cfg.keep_best, stage)
-            T = data.u.shape[-2]
             prep = None
             if cfg.optimizer == "lbfgs" and scripted_lbfgs:
                 prep = predictor.loss_inputs(data.u, q_in, tuple(state), q_target)  # None: not bipolar
@@ -143,7 +162,6 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                     opt.step_objective(predictor.objective_from(prep))
                 except FloatingPointError as e:
                     raise Diverged(stage, ep, str(e)) from None
-                chunks = ()
             elif cfg.optimizer == "lbfgs":
                 f = loss_fn(data.u, q_in, tuple(state), q_target)
 
@@ -153,15 +171,9 @@ def train_predictor(predictor: Predictor, data: ExcitationData, cfg: StageConfig
                     check_finite(loss, params, stage, ep)
                     return loss
                 opt.step(closure)
-                chunks = ()
             else:
-                chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
-            for idx in chunks:
-                opt.zero_grad(set_to_none=True)
-                loss = loss_fn(data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
-                               q_target[..., idx, :])()
-                check_finite(loss, params, stage, ep)
-                opt.step()
+                chunk_updates(opt, loss_fn, data.u, q_in, tuple(state), q_target, cfg.updates_per_epoch,
+                              lambda loss: check_finite(loss, params, stage, ep))
         else:
             # online MSE accumulated while the weights moved: the snapshot is the end-of-epoch one
             mse = _per_pattern_epoch(predictor, data, opt, parallel, params, stage, ep)

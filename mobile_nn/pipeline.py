@@ -6,9 +6,8 @@ and the run's output directory.
 from __future__ import annotations
 
 import math
-import threading
 import time
-from concurrent.futures import Future
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -77,20 +76,6 @@ def run_training(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fa
     return run_single(parts, cfg, out_dir, resume=resume)
 
 
-def background(fn, *args, **kwargs) -> Future:
-    """``fn(*args, **kwargs)`` on a worker thread (torch ops release the GIL, so it runs on
-    another core); ``.result()`` returns its value or raises its exception."""
-    fut: Future = Future()
-
-    def work():
-        try:
-            fut.set_result(fn(*args, **kwargs))
-        except BaseException as e:
-            fut.set_exception(e)
-    threading.Thread(target=work, daemon=True, name=getattr(fn, "__name__", "background")).start()
-    return fut
-
-
 def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = False) -> dict:
     """Run identification and controller training, evaluate, write every output.
 
@@ -141,8 +126,10 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
         # and the TensorBoard writer are made on the second core while identification runs
         # (its TorchScript releases the GIL); started after the training data, whose
         # Python-side work they would otherwise slow down
-        val_job = background(parts.excitation.generate, robot, g_val,
-                             n_sequences=int(cfg.get("validation_sequences", 1)), dtype=dtype)
+        pool = ThreadPoolExecutor(1, thread_name_prefix="validation-data")
+        val_job = pool.submit(parts.excitation.generate, robot, g_val,
+                              n_sequences=int(cfg.get("validation_sequences", 1)), dtype=dtype)
+        pool.shutdown(wait=False)  # the worker ends with its one job; val_job.result() waits for it
         logger = Logger(out / "tb")
         scaling = Scaling.from_design(parts.excitation.u_range, parts.excitation.box, robot.Ts, robot.L,
                                       q_data=data.q)

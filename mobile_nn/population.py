@@ -172,7 +172,7 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
     predictor and stacked data U (P, S, T, 2), Q (P, S, T+1, 3). Returns per-member
     StageResults (final_mse and keep-best restoration are left to the caller, which has
     the single models) and the keep-best snapshots."""
-    from .identification import StageResult, _scaled_loss, pose_sq_error
+    from .identification import StageResult, chunk_updates, loss_closure, pose_sq_error
     from .optim import lr_at, make_optimizer
 
     P = stack.P
@@ -185,22 +185,8 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
     opt = make_optimizer(params, cfg, batched=True)
     q_target = Q[..., 1:, :]
 
-    def loss_fn(u, q_in, state, q_t):
-        # the single run's loss_fn (identification.train_predictor), per member
-        prep = stack.loss_inputs(u, q_in, state, q_t)
-
-        def f():
-            if prep is None:
-                q_hat, _ = stack.step(u, q_in, state)
-                loss = _scaled_loss(stack, q_t, q_hat).reshape(P, -1).mean(-1)
-                loss.sum().backward()
-                return loss
-            with torch.no_grad():  # written out: recording an autograd graph would only cost
-                loss, grads = stack.loss_and_grad_from(prep)
-            for p, g in zip(params, grads):
-                p.grad = g
-            return loss
-        return f
+    def loss_fn(u, q_in, state, q_t):  # the single run's, per member
+        return loss_closure(stack, params, u, q_in, state, q_t, written=True, members=P)
 
     bar = tqdm(range(cfg.epochs), desc=f"predictor/{stage} x{P}", disable=not progress, leave=False,
                dynamic_ncols=True)
@@ -210,7 +196,6 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
         pred, (q_in, *state) = stack.record_states(U, Q, q0=Q[..., 0, :], parallel=parallel)
         mse = pose_sq_error(q_target, pred).reshape(P, -1).mean(-1).tolist()
         _record(res, best, mse, ep, members, cfg.keep_best, stage, seeds)
-        T = U.shape[-2]
         if cfg.optimizer == "lbfgs":
             f = loss_fn(U, q_in, tuple(state), q_target)
 
@@ -220,15 +205,9 @@ def train_predictors(stack, U, Q, cfg, parallel: bool, stage: str, seeds, log=No
                 _check_finite(loss, params, stage, ep, seeds)
                 return loss
             opt.step(closure)
-            chunks = ()
         else:
-            chunks = torch.arange(T).tensor_split(cfg.updates_per_epoch)
-        for idx in chunks:
-            opt.zero_grad(set_to_none=True)
-            loss = loss_fn(U[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
-                           q_target[..., idx, :])()
-            _check_finite(loss, params, stage, ep, seeds)
-            opt.step()
+            chunk_updates(opt, loss_fn, U, q_in, tuple(state), q_target, cfg.updates_per_epoch,
+                          lambda loss: _check_finite(loss, params, stage, ep, seeds))
         _log_epoch(log, f"predictor/{stage}_mse", mse, ep, members)
         bar.set_postfix(mse0=f"{mse[0]:.2e}", refresh=False)
     bar.close()

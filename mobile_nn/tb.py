@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import math
-import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 __all__ = ["Logger", "flat_hparams"]
@@ -25,6 +25,13 @@ def flat_hparams(cfg: dict, prefix: str = "") -> dict:
     return out
 
 
+def _open_writer(log_dir: str):
+    # imported here: tensorboard's protobufs are not needed without a log dir
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(log_dir)
+
+
 class Logger:
     """Thin wrapper over SummaryWriter writing into ``log_dir`` (None disables it).
 
@@ -36,32 +43,19 @@ class Logger:
     def __init__(self, log_dir: str | Path | None):
         self.writer = None
         self._pending: list[tuple[str, float, int, float]] = []
-        self._error: BaseException | None = None
-        self._thread = None
+        self._opening = None  # the Future of the writer, until it is taken
         if log_dir is not None:
-            self._thread = threading.Thread(target=self._open, args=(str(log_dir),), daemon=True,
-                                            name="tensorboard-writer")
-            self._thread.start()
-
-    def _open(self, log_dir: str) -> None:
-        try:
-            # imported here: tensorboard's protobufs are not needed without a log dir
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(log_dir)
-        except BaseException as e:  # re-raised on the caller's thread by _ready
-            self._error = e
+            pool = ThreadPoolExecutor(1, thread_name_prefix="tensorboard-writer")
+            self._opening = pool.submit(_open_writer, str(log_dir))
+            pool.shutdown(wait=False)
 
     def _ready(self, wait: bool) -> bool:
-        """Whether the writer can be used now (``wait``: block until it can); flushes
-        what was logged before it was."""
-        if self._thread is not None:
-            if not wait and self._thread.is_alive():
+        """Whether the writer can be used now (``wait``: block until it can; a failure to
+        open it is raised here); flushes what was logged before it was."""
+        if self._opening is not None:
+            if not wait and not self._opening.done():
                 return False
-            self._thread.join()
-            self._thread = None
-            if self._error is not None:
-                raise self._error
+            self.writer, self._opening = self._opening.result(), None
             for tag, value, step, wall in self._pending:
                 self.writer.add_scalar(tag, value, step, walltime=wall)
             self._pending = []
@@ -70,7 +64,7 @@ class Logger:
     def scalar(self, tag: str, value: float, step: int) -> None:
         if not (isinstance(value, (int, float)) and math.isfinite(value)):
             return
-        if self._thread is not None and not self._ready(wait=False):
+        if self._opening is not None and not self._ready(wait=False):
             self._pending.append((tag, float(value), int(step), time.time()))
         elif self.writer is not None:
             self.writer.add_scalar(tag, value, step)

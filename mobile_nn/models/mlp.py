@@ -1,14 +1,15 @@
 """The feedforward kinematics neural controller of eq. 27-31 (figure 4): an MLP 8-11-2."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..scaling import Scaling
-from ..robot import wrap_angle
 from .base import Controller, get_activation, mm1, register_scaling, uniform_
 from .elman import pose_features
 
-__all__ = ["MLPController", "INPUTS"]
+__all__ = ["MLPController", "INPUTS", "error_features"]
 
 #: The 8 inputs each choice feeds the controller.
 INPUTS = {
@@ -20,6 +21,25 @@ INPUTS = {
     # Absolute quantities: the next reference pose, the current pose, the previous control.
     "paper": ("xr(k+1)", "yr(k+1)", "thetar(k+1)", "x(k)", "y(k)", "theta(k)", "VR(k-1)", "VL(k-1)"),
 }
+
+
+def error_features(q: torch.Tensor, q_ref1: torch.Tensor, dref: torch.Tensor, un: torch.Tensor,
+                   d_scale2: torch.Tensor) -> torch.Tensor:
+    """The ``error`` inputs: the body-frame error to q_r(k+1) and the body-frame reference
+    increment ``dref`` = q_r(k+2) - q_r(k+1), scaled, then the scaled previous control
+    ``un``; one cos/sin of the heading (this runs every control step: few ops matter).
+    Plain aten ops, so the scripted loops of :mod:`mobile_nn.control` compile this same
+    function and compute the eager numbers bit for bit."""
+    th = q[..., 2:3]
+    c, s = torch.cos(th), torch.sin(th)
+    d1 = q_ref1 - q
+    d = torch.cat((d1, dref.expand_as(d1)), dim=-1)
+    x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
+    t1 = t[..., :1]
+    two_pi = 2.0 * math.pi  # robot.wrap_angle, written out for TorchScript
+    t = torch.cat((t1 - two_pi * torch.round(t1 / two_pi), t[..., 1:]), dim=-1)
+    e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
+    return torch.cat((e / d_scale2, un), dim=-1)
 
 
 class MLPController(Controller):
@@ -66,17 +86,7 @@ class MLPController(Controller):
             qc, qs = self.q_centre, self.q_scale
             return torch.cat((pose_features(q_ref1, qc, qs, "pose").expand_as(q), pose_features(q, qc, qs, "pose"),
                               un), dim=-1)
-        # body-frame error to q_r(k+1) and body-frame reference increment q_r(k+2) - q_r(k+1),
-        # with one cos/sin of the heading (this runs every control step: few ops matter)
-        th = q[..., 2:3]
-        c, s = torch.cos(th), torch.sin(th)
-        d1 = q_ref1 - q
-        d = torch.cat((d1, (q_ref2 - q_ref1).expand_as(d1)), dim=-1)
-        x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
-        t1 = t[..., :1]
-        t = torch.cat((wrap_angle(t1), t[..., 1:]), dim=-1)
-        e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
-        return torch.cat((e / self.d_scale2, un), dim=-1)
+        return error_features(q, q_ref1, q_ref2 - q_ref1, un, self.d_scale2)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         hc = self.act(mm1(z, self.V.mT) - self.Vb)

@@ -43,9 +43,13 @@ class _Stacked(nn.Module):
 
     _params: tuple[str, ...] = ()
     _vectors: tuple[str, ...] = ()  # per-member vectors kept as (P, 1, k) for broadcasting
+    _meta: tuple[str, ...] = ()  # architecture attributes, the same for every member (see stackable)
 
-    def _stack_from(self, members: Sequence[nn.Module]) -> None:
+    def __init__(self, members: Sequence[nn.Module]):
+        super().__init__()
         m0 = members[0]
+        for name in self._meta + ("act",):
+            setattr(self, name, getattr(m0, name))
         self.P = len(members)
         for name in self._params:
             w = torch.stack([getattr(m, name).detach() for m in members])
@@ -94,14 +98,10 @@ class StackedElman(_Stacked):
 
     _params = ("VH", "VC", "Vb", "W", "Wb")
     _vectors = ("Vb", "Wb")
+    _meta = ("hidden", "act_name", "target", "features_kind")
 
     def __init__(self, members: Sequence[ModifiedElman]):
-        super().__init__()
-        m0 = members[0]
-        self.hidden, self.act_name, self.target, self.features_kind = m0.hidden, m0.act_name, m0.target, \
-            m0.features_kind
-        self.act = m0.act
-        self._stack_from(members)
+        super().__init__(members)
         self.register_buffer("alpha", torch.stack([m.alpha for m in members])[:, None, :].clone())
         self.register_buffer("beta", torch.stack([m.beta for m in members])[:, None, :].clone())
 
@@ -169,14 +169,7 @@ class StackedMLP(_Stacked):
 
     _params = ("V", "Vb", "W", "Wb")
     _vectors = ("Vb", "Wb")
-
-    def __init__(self, members: Sequence[MLPController]):
-        super().__init__()
-        m0 = members[0]
-        self.hidden, self.inputs_kind, self.act_name, self.n_inputs = m0.hidden, m0.inputs_kind, m0.act_name, \
-            m0.n_inputs
-        self.act = m0.act
-        self._stack_from(members)
+    _meta = ("hidden", "inputs_kind", "act_name", "n_inputs")
 
     features = MLPController.features
 
