@@ -49,12 +49,19 @@ def save_npz(path, **arrays) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def save_checkpoint(path, model: torch.nn.Module, extra: dict | None = None) -> None:
-    """State dict plus plain-type metadata (``model.metadata()``), written atomically."""
+def checkpoint_payload(model: torch.nn.Module, extra: dict | None = None) -> dict:
+    """What :func:`save_checkpoint` writes: the state dict (copied) plus plain-type
+    metadata (``model.metadata()``) and ``extra``."""
     payload = {"state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
                "metadata": model.metadata() if hasattr(model, "metadata") else {}}
     if extra:
         payload.update(extra)
+    return payload
+
+
+def save_checkpoint(path, model: torch.nn.Module, extra: dict | None = None) -> None:
+    """:func:`checkpoint_payload`, written atomically."""
+    payload = checkpoint_payload(model, extra)
     buf = io.BytesIO()
     torch.save(payload, buf)
     atomic_write_bytes(path, buf.getvalue())

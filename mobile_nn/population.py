@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .checkpoint import atomic_write_bytes, load_checkpoint, write_json
+from .checkpoint import atomic_write_bytes, checkpoint_payload, load_checkpoint, write_json
 from .errors import Diverged
 
 __all__ = ["run_population", "summarise"]
@@ -125,8 +125,7 @@ class _Best:
                 self.params[k][idx] = v.detach()[idx]
 
     def state(self, i: int) -> dict:
-        names = self.module._vectors
-        return {k: (v[i, 0] if k in names else v[i]).clone() for k, v in self.params.items()}
+        return self.module.member_state(i, self.params)
 
 
 def _record(res, best: _Best, mse: list[float], ep: int, members, keep: bool, stage: str, seeds) -> None:
@@ -406,10 +405,9 @@ def _run_batched(parts, cfg: dict, out_dir) -> dict:
         timing["evaluation"] = time.perf_counter() - t
         for name in ("predictor.pt", "controller.pt", "rollout.npz"):
             shutil.copyfile(out / "members" / "0" / name, out / name)
-        models = {"seeds": seeds, "predictor": [], "controller": []}
-        for i in range(n):  # as the sequential path stores them: each member's checkpoint dict
-            for kind in ("predictor", "controller"):
-                models[kind].append(load_checkpoint(out / "members" / str(i) / f"{kind}.pt"))
+        # as the sequential path stores them: each member's checkpoint dict
+        models = {"seeds": seeds, "predictor": [checkpoint_payload(p) for p in preds],
+                  "controller": [checkpoint_payload(c) for c in ctrls]}
         buf = io.BytesIO()
         torch.save(models, buf)
         atomic_write_bytes(out / "population_models.pt", buf.getvalue())

@@ -72,9 +72,11 @@ class _Stacked(nn.Module):
         """A per-member (P, 1, k) vector shaped to broadcast against a (P, ..., k) tensor."""
         return v.reshape(self.P, *([1] * (ndim - 2)), v.shape[-1])
 
-    def member_state(self, i: int) -> dict:
-        """Member i's parameters under the single model's names and shapes."""
-        return {name: (getattr(self, name)[i, 0] if name in self._vectors else getattr(self, name)[i]).detach().clone()
+    def member_state(self, i: int, tensors: dict | None = None) -> dict:
+        """Member i's parameters under the single model's names and shapes (of ``tensors``,
+        stacked like the parameters, e.g. a snapshot of them; default: the parameters)."""
+        src = tensors if tensors is not None else {name: getattr(self, name) for name in self._params}
+        return {name: (src[name][i, 0] if name in self._vectors else src[name][i]).detach().clone()
                 for name in self._params}
 
     @torch.no_grad()
