@@ -13,10 +13,9 @@ defaults:
   - override hydra/callbacks: summary   # summary.md / summary.json at the end of every sweep
 
 seed: 0
-population: 1           # N > 1: train N seeds (seed, seed+1, ...) in one process (mobile_nn/population.py)
+population: 1           # N > 1: train N seeds (seed, seed+1, ...) as one batched run (vmap over the members)
 dtype: float64          # float64 | float32
 threads: 1              # torch intra-op threads; tiny networks run fastest on one
-kernels: auto           # per-pattern recipe (experiment=paper): auto = compiled C when cc exists | c | torch
 progress: true          # tqdm bar per training stage
 figures: true           # write figures/ (and add them to TensorBoard)
 validation_sequences: 1 # held-out excitation sequences for predictor.validation_*

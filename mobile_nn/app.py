@@ -1,7 +1,7 @@
 """Glue between a composed config and the library: validation, building, error reporting.
 
-The only module that touches OmegaConf/Hydra objects; the algorithms below it see plain
-dicts and built objects.
+The only module that touches OmegaConf/Hydra objects: it validates a composed config once,
+then hands the library typed objects (:class:`~mobile_nn.config.RunConfig`, built parts).
 """
 from __future__ import annotations
 
@@ -9,17 +9,36 @@ import math
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from .checkpoint import atomic_write_bytes
-from .errors import CheckpointError, ConfigError, Diverged
-from .optim import StageConfig
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.utils import instantiate
 
-__all__ = ["build_parts", "validate", "train_main", "report_errors", "group_options"]
+from .checkpoint import atomic_write_bytes, load_checkpoint
+from .comparison import Case, compare, summarise, write_comparison
+from .config import DTYPES, ControllerTraining, RunConfig
+from .control import FRAMES, JACOBIANS
+from .errors import CheckpointError, ConfigError, Diverged
+from .evaluation import episode_metrics, evaluate, write_episode
+from .models import from_checkpoint
+from .models.base import ACTIVATIONS, Controller, Predictor
+from .optim import StageConfig, is_residual_optimizer
+from .pipeline import Parts, run_training
+from .scaling import Scaling
+from .scenarios import Scenario
+from .sweep import file_stamp, objective_value, record_failure
+from .tb import Logger, flat_hparams
+from .tracking import NeuralTracker
+from .trajectories import get as get_trajectory
+
+__all__ = ["build_parts", "validate", "run_config", "train_main", "report_errors", "group_options"]
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
@@ -59,9 +78,6 @@ def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> No
     if any(a in ("-m", "--multirun") or a.startswith("--") for a in argv):
         return
     overrides = [a for a in argv if not a.startswith(("hydra.", "hydra/", "+hydra", "-"))]
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
     try:
         with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
             compose(config_name, overrides=overrides)
@@ -101,10 +117,8 @@ def validate(cfg: DictConfig) -> None:
     naming the full key, the value and what is allowed.
 
     Keys of the excitation and the trajectory are checked by their classes' own validators
-    when :func:`build_parts` builds them (also before any work starts)."""
-    from .control import FRAMES, JACOBIANS
-    from .models.base import ACTIVATIONS
-    from .pipeline import DTYPES
+    when :func:`build_parts` builds them, and the stages' optimisers when
+    :func:`run_config` builds them (also before any work starts)."""
 
     absent = object()
 
@@ -181,11 +195,6 @@ def validate(cfg: DictConfig) -> None:
     if not (isinstance(cfg.get("dtype"), str) and cfg.get("dtype") in DTYPES):
         raise ConfigError(f"dtype={show(cfg.get('dtype'))}: must be one of {list(DTYPES)}")
     _require_positive(cfg, "threads", integer=True)
-    from .ckernels import MODES
-
-    kernels = cfg.get("kernels", "auto")
-    if kernels not in MODES:
-        raise ConfigError(f"kernels={show(kernels)}: must be one of {list(MODES)}")
     positive("population", integer=True)
     _require_positive(cfg, "validation_sequences", integer=True)
     positive("checkpoint.every", integer=True, allow_zero=True)
@@ -239,21 +248,74 @@ def validate(cfg: DictConfig) -> None:
     one_of("controller.adapt_error", ["measured", "model"])
 
     # ---------------------------------------------------------------- training stages
-    for stage in ("identification.series_parallel", "identification.parallel", "controller"):
-        d = OmegaConf.to_container(OmegaConf.select(cfg, stage), resolve=True)
+    for stage in STAGES:
         _require_positive(cfg, f"{stage}.epochs", integer=True, allow_zero=True)
         _require_positive(cfg, f"{stage}.lr")
-        try:
-            StageConfig(**{k: d[k] for k in StageConfig.__dataclass_fields__ if k in d})
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"{stage}.{e}") from None
+        stage_config(cfg, stage, population=int(cfg.get("population", 1) or 1))
+
+
+STAGES = ("identification.series_parallel", "identification.parallel", "controller")
+
+
+def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
+    """The training stage at ``key``, its optimiser built from its ``_target_`` node and
+    tried on a dummy parameter, so a bad class or argument fails here in one line."""
+    d = OmegaConf.select(cfg, key)
+    node = d.get("optimizer")
+    if not (OmegaConf.is_dict(node) and "_target_" in node):
+        shown = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+        raise ConfigError(f"{key}.optimizer={shown!r}: must be a node with _target_ and _partial_: true, e.g. "
+                          f"{{_target_: torch.optim.Adam, _partial_: true}}")
+    try:
+        factory = instantiate(node, _partial_=True)
+        probe = factory([torch.zeros(1, requires_grad=True)], lr=float(d.get("lr", 1.0)))
+    except Exception as e:  # InstantiationException wraps the class's own error
+        cause = e.__cause__ or e
+        first = (str(cause).strip().splitlines() or [type(cause).__name__])[0]
+        raise ConfigError(f"{key}.optimizer: {first}") from None
+    if not hasattr(probe, "step") or not hasattr(probe, "param_groups"):
+        raise ConfigError(f"{key}.optimizer: {node._target_} is not an optimiser (no step / param_groups)")
+    plain = {k: v for k, v in OmegaConf.to_container(d, resolve=True).items()
+             if k in StageConfig.__dataclass_fields__ and k != "optimizer"}
+    try:
+        sc = StageConfig(optimizer=factory, **plain)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{key}.{e}") from None
+    residual, lbfgs = is_residual_optimizer(probe), isinstance(probe, torch.optim.LBFGS)
+    if (residual or lbfgs) and sc.mode != "batched":
+        raise ConfigError(f"{key}.optimizer: {node._target_} takes whole-batch steps; it needs {key}.mode=batched")
+    if residual and key == "controller":
+        raise ConfigError(f"{key}.optimizer: {node._target_} needs residuals; the controller stage takes a "
+                          f"gradient optimiser (torch.optim)")
+    if lbfgs and population > 1:
+        raise ConfigError(f"{key}.optimizer: torch.optim.LBFGS would run one line search for all {population} "
+                          f"members; use mobile_nn.lm.LevenbergMarquardt or a first-order optimiser")
+    return sc
+
+
+def run_config(cfg: DictConfig) -> RunConfig:
+    """The validated config as the typed settings the library sees."""
+    c = cfg.controller
+    population = int(cfg.get("population", 1) or 1)
+    ctrl = ControllerTraining(stage=stage_config(cfg, "controller", population), frame=c.get("frame", "exact"),
+                              jacobian=c.get("jacobian", "predictor"), horizon=int(c.get("horizon", 1)),
+                              train_periods=float(c.get("train_periods", 1)), train_robots=int(c.get("train_robots", 1)),
+                              start_noise=tuple(float(v) for v in c.get("start_noise", (0, 0, 0))))
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    keep = ("seed", "predictor", "controller", "identification", "excitation", "trajectory", "robot")
+    return RunConfig(seed=int(cfg.seed), population=population, dtype=cfg.get("dtype", "float64"),
+                     threads=int(cfg.get("threads", 1)), progress=bool(cfg.get("progress", True)),
+                     figures=bool(cfg.get("figures", True)),
+                     validation_sequences=int(cfg.get("validation_sequences", 1)),
+                     checkpoint_every=int((cfg.get("checkpoint") or {}).get("every", 25)),
+                     kill_after=(cfg.get("debug") or {}).get("kill_after"),
+                     series_parallel=stage_config(cfg, "identification.series_parallel", population),
+                     parallel=stage_config(cfg, "identification.parallel", population), controller=ctrl,
+                     hparams=flat_hparams({k: plain[k] for k in keep if k in plain}))
 
 
 def build_parts(cfg: DictConfig):
     """Instantiate robot, excitation, trajectory and the model factories."""
-    from hydra.utils import instantiate
-
-    from .pipeline import Parts
 
     def build(key):
         try:
@@ -265,8 +327,6 @@ def build_parts(cfg: DictConfig):
     parts = Parts(robot=build("robot"), excitation=build("excitation"), trajectory=build("trajectory"),
                   make_predictor=build("predictor"), make_controller=build("controller.model"))
     # build once to surface constructor errors (sizes, names) before any work starts
-    from .scaling import Scaling
-
     box = parts.excitation.box or ((-1.0, -1.0, -3.2), (1.0, 1.0, 3.2))  # units only matter here
     sc = Scaling.from_design(parts.excitation.u_range, box, parts.robot.Ts, parts.robot.L)
     for key, factory in (("predictor", parts.make_predictor), ("controller.model", parts.make_controller)):
@@ -293,7 +353,6 @@ def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False
     In a multirun job every failure, expected or not, is recorded in
     ``out_dir/metrics.json`` (``status`` config_error | diverged | error, ``error``,
     ``objective: Infinity``) and the job dir is kept, so the sweep summary lists it."""
-    from .sweep import file_stamp, record_failure
 
     full = os.environ.get("HYDRA_FULL_ERROR") == "1"
     before = file_stamp(Path(out_dir) / "metrics.json") if multirun else None
@@ -334,8 +393,6 @@ def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False
 
 def train_main(cfg: DictConfig, out_dir: str | Path) -> float:
     """What ``scripts/train.py`` runs: validate, build, train, return the objective."""
-    from .pipeline import run_training
-
     out = Path(out_dir)
     resume = cfg.get("resume")
     if resume is not None:
@@ -350,18 +407,14 @@ def train_main(cfg: DictConfig, out_dir: str | Path) -> float:
             cfg.debug.kill_after = None  # a fault injected into the first attempt is not repeated
     validate(cfg)
     parts = build_parts(cfg)
+    settings = run_config(cfg)
     if resume is None:
         atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
-    plain = OmegaConf.to_container(cfg, resolve=True)
-    metrics = run_training(parts, plain, out, resume=resume is not None)
-    from .sweep import objective_value
-
+    metrics = run_training(parts, settings, out, resume=resume is not None)
     return objective_value(metrics, cfg.get("objective", "tracking.mse"))
 
 
 def _instantiate(cfg: DictConfig, key: str):
-    from hydra.utils import instantiate
-
     node = OmegaConf.select(cfg, key)
     if node is None:
         raise ConfigError(f"{key} is missing")
@@ -375,17 +428,12 @@ def _instantiate(cfg: DictConfig, key: str):
 
 def load_run_models(run_dir: str | Path):
     """predictor and controller of a training run dir, rebuilt from their checkpoints."""
-    from .checkpoint import load_checkpoint
-    from .models import from_checkpoint
-
     run = Path(run_dir)
     if not run.is_dir():
         raise CheckpointError(f"run={run}: no such run directory")
     models = []
     for name in ("predictor.pt", "controller.pt"):
         models.append(from_checkpoint(load_checkpoint(run / name), run / name))
-    from .models.base import Controller, Predictor
-
     if not isinstance(models[0], Predictor) or not isinstance(models[1], Controller):
         raise CheckpointError(f"run={run}: predictor.pt / controller.pt hold the wrong kinds of model")
     return models[0], models[1]
@@ -420,12 +468,6 @@ def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "
 
 def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     """What ``scripts/evaluate.py`` runs; returns tracking.mse."""
-    import torch
-
-    from .evaluation import episode_metrics, evaluate, write_episode
-    from .pipeline import DTYPES
-    from .tb import Logger, flat_hparams
-
     out = Path(out_dir)
     if cfg.get("dtype") not in DTYPES:
         raise ConfigError(f"dtype={cfg.get('dtype')!r}: must be one of {list(DTYPES)}")
@@ -464,9 +506,6 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
 
 
 def _compose_train(overrides: list[str]) -> DictConfig:
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
@@ -479,14 +518,6 @@ def _compose_train(overrides: list[str]) -> DictConfig:
 
 def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
     """What ``scripts/compare.py`` runs: train missing neural runs, compare, write tables."""
-    import time
-
-    import torch
-
-    from .comparison import Case, compare, summarise, write_comparison
-    from .pipeline import run_training
-    from .scenarios import Scenario
-
     out = Path(out_dir)
     t0 = time.perf_counter()
     names = list(cfg.controllers)
@@ -500,12 +531,10 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
         if s not in cfg.scenario_defs:
             raise ConfigError(f"scenarios: unknown scenario {s!r}; defined: {', '.join(cfg.scenario_defs)}")
         d = cfg.scenario_defs[s]
-        from .trajectories import get
-
         plain = OmegaConf.to_container(d, resolve=True)
         params = plain.get("params") or {}
         try:
-            traj = get(d.trajectory, **params)
+            traj = get_trajectory(d.trajectory, **params)
             knobs = plain.get("knobs") or {}
             sc = Scenario(name=s, **knobs)
         except (TypeError, ValueError) as e:
@@ -531,7 +560,7 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
             run_dir = out / "train" / f"seed{seed}"
             atomic_write_bytes(run_dir / "config.yaml", OmegaConf.to_yaml(tcfg, resolve=True).encode())
             print(f"training the neural controller, seed {seed} -> {run_dir}", flush=True)
-            run_training(build_parts(tcfg), OmegaConf.to_container(tcfg, resolve=True), run_dir)
+            run_training(build_parts(tcfg), run_config(tcfg), run_dir)
             runs[seed] = run_dir
 
     root = OmegaConf.create({"robot": OmegaConf.to_container(cfg.robot, resolve=True)})

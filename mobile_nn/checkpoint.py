@@ -141,10 +141,9 @@ class StageCheckpoint:
         model.load_state_dict(st["state_dict"])
         if opt is not None and st.get("optimizer") is not None:
             opt.load_state_dict(st["optimizer"])
-        res.history = list(st["history"])
-        if hasattr(res, "model_history"):
-            res.model_history = list(st.get("model_history", []))
-        res.best_mse, res.best_epoch = float(st["best_mse"]), int(st["best_epoch"])
+        res.history = [list(h) for h in st["history"]]
+        res.model_history = [list(h) for h in st.get("model_history", [])] or res.model_history
+        res.best_mse, res.best_epoch = list(st["best_mse"]), list(st["best_epoch"])
         res.best_state = st.get("best_state")
         if st.get("rng") is not None:
             torch.set_rng_state(st["rng"])
@@ -158,11 +157,10 @@ class StageCheckpoint:
         payload = {"state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
                    "metadata": model.metadata() if hasattr(model, "metadata") else {},
                    "optimizer": None if opt is None else opt.state_dict(), "epoch": int(epoch),
-                   "history": [float(h) for h in res.history], "best_mse": float(res.best_mse),
-                   "best_epoch": int(res.best_epoch), "best_state": res.best_state, "done": bool(done),
-                   "rng": torch.get_rng_state()}
-        if hasattr(res, "model_history"):
-            payload["model_history"] = [float(h) for h in res.model_history]
+                   "history": [[float(v) for v in h] for h in res.history],
+                   "best_mse": [float(v) for v in res.best_mse], "best_epoch": [int(v) for v in res.best_epoch],
+                   "best_state": res.best_state, "done": bool(done), "rng": torch.get_rng_state(),
+                   "model_history": [[float(v) for v in h] for h in res.model_history]}
         buf = io.BytesIO()
         torch.save(payload, buf)
         atomic_write_bytes(self.path, buf.getvalue())

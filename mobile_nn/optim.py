@@ -1,19 +1,17 @@
 """Training-stage settings shared by the identification and controller trainers."""
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import torch
 
-from .adam import Adam
 from .errors import Diverged
-from .lbfgs import BatchedLBFGS
-from .sgd import SGD
 
 __all__ = ["StageConfig", "make_optimizer", "lr_at", "check_finite"]
 
-OPTIMIZERS = ("adam", "sgd", "lbfgs")
 SCHEDULES = ("constant", "cosine")
 
 
@@ -24,9 +22,10 @@ class StageConfig:
     Args:
         epochs: passes over the data (identification) or the reference (controller).
         lr: learning rate (the paper's eta).
-        optimizer: ``adam``, ``sgd`` (plain gradient descent, the paper's rule) or
-            ``lbfgs`` (full-batch quasi-Newton with a strong-Wolfe line search; with
-            ``batched`` it runs ``updates_per_epoch`` iterations per epoch on the whole data).
+        optimizer: a factory ``optimizer(params, lr=...)``: a ``torch.optim`` class (or
+            a partial of one, built from a config's ``_target_`` + ``_partial_``), or
+            :class:`~mobile_nn.lm.LevenbergMarquardt`, which needs the stage's residuals
+            and runs ``updates_per_epoch`` iterations per epoch on the whole data.
         mode: ``batched``: one update per epoch from the loss of every pattern at once
             (recurrent state recorded in a no-gradient pass and treated as an input, as
             eq. 15-26 do); ``per_pattern``: one update per pattern / per control step, the
@@ -42,7 +41,7 @@ class StageConfig:
 
     epochs: int = 100
     lr: float = 0.01
-    optimizer: str = "adam"
+    optimizer: Callable[..., Any] = field(default_factory=lambda: functools.partial(_torch_optim, "Adam"))
     mode: str = "batched"
     schedule: str = "constant"
     lr_final: float = 0.1
@@ -58,8 +57,8 @@ class StageConfig:
             raise ValueError(f"epochs must be a non-negative integer, got {self.epochs!r}")
         if not (number(self.lr) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if not callable(self.optimizer):
+            raise ValueError(f"optimizer must be an optimiser factory (_target_ + _partial_), got {self.optimizer!r}")
         if self.mode not in ("batched", "per_pattern"):
             raise ValueError(f"mode must be 'batched' or 'per_pattern', got {self.mode!r}")
         if self.schedule not in SCHEDULES:
@@ -77,18 +76,18 @@ class StageConfig:
             raise ValueError(f"stop_at_mse must be a positive finite number or null, got {self.stop_at_mse!r}")
 
 
-def make_optimizer(params, cfg: StageConfig, batched: bool = False):
-    """The stage's optimiser. ``batched``: the parameters carry a leading member dimension
-    (a population); Adam and SGD are elementwise, so only L-BFGS needs to know."""
-    if cfg.optimizer == "adam":
-        # torch's foreach Adam, bit for bit, without the torch._dynamo import (mobile_nn/adam.py)
-        return Adam(params, lr=cfg.lr)
-    if cfg.optimizer == "lbfgs":
-        # torch.optim.LBFGS's algorithm, re-written so that a population's members each get
-        # their own line search (mobile_nn/lbfgs.py); a single run takes the same class
-        return BatchedLBFGS(params, lr=cfg.lr, max_iter=cfg.updates_per_epoch, history_size=20,
-                            batched=batched)
-    return SGD(params, lr=cfg.lr)  # torch.optim.SGD's rule, without its torch._dynamo import
+def _torch_optim(name: str, params, **kw):
+    return getattr(torch.optim, name)(params, **kw)
+
+
+def make_optimizer(params, cfg: StageConfig):
+    """The stage's optimiser on ``params`` at the stage's learning rate."""
+    return cfg.optimizer(params, lr=cfg.lr)
+
+
+def is_residual_optimizer(opt) -> bool:
+    """Whether ``opt`` steps on residuals (Levenberg-Marquardt) rather than on .grad."""
+    return hasattr(opt, "step") and getattr(opt, "needs_residuals", False)
 
 
 def lr_at(cfg: StageConfig, epoch: int) -> float:

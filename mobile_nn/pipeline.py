@@ -1,37 +1,43 @@
 """A training run as a whole: identification, controller training, evaluation, outputs.
 
-Knows files, knows no Hydra: the entry point hands it built parts, a plain config dict
-and the run's output directory.
+Knows files, knows no Hydra: the entry point hands it built parts, a typed
+:class:`~mobile_nn.config.RunConfig` and the run's output directory.
+
+A population (``population=N``) is this same run, batched: member i is built with seed
+``seed + i`` exactly as a single run with that seed is, the members' tensors are stacked
+(:class:`~mobile_nn.members.Members`), and the same trainers run them under ``vmap``.
 """
 from __future__ import annotations
 
+import io
 import math
+import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from . import ckernels
-from .checkpoint import StageCheckpoint, save_checkpoint, save_npz, write_json
-from .control import closed_loop, train_controller
+from . import plotting
+from .checkpoint import StageCheckpoint, atomic_write_bytes, checkpoint_payload, save_checkpoint, save_npz, write_json
+from .config import RunConfig
+from .control import rollout, train_controller
 from .errors import Diverged
 from .identification import StageResult, pose_sq_error, predictor_mse, train_predictor
+from .members import Members, call
 from .metrics import tracking_metrics
 from .models.base import Controller, Predictor
-from .optim import StageConfig
-from .robot import Unicycle
+from .population import summarise
+from .robot import Unicycle, body_to_wheels
 from .scaling import Scaling
-from .signals import HybridPRBS
-from .tb import Logger, flat_hparams
-from .trajectories import Trajectory
+from .signals import ExcitationData, HybridPRBS
+from .tb import Logger
+from .trajectories import Reference, Trajectory
 
-__all__ = ["Parts", "run_training", "run_single", "seed_generators", "DTYPES", "PAPER"]
-
-DTYPES = {"float64": torch.float64, "float32": torch.float32}
+__all__ = ["Parts", "run_training", "seed_generators", "PAPER"]
 
 #: The paper's reported figures (section 4).
 PAPER = {"predictor.series_parallel_mse": 5e-4, "predictor.parallel_mse": 7.3e-6,
@@ -49,6 +55,21 @@ class Parts:
     make_controller: Callable[..., Controller]
 
 
+@dataclass
+class Member:
+    """What one seed's run is built from, before any training."""
+
+    seed: int
+    data: ExcitationData
+    validation: ExcitationData
+    predictor: Predictor
+    controller: Controller
+    ref_train: Reference
+    q0_train: torch.Tensor
+    ref: Reference
+    q0: torch.Tensor
+
+
 def seed_generators(seed: int, n: int) -> list[torch.Generator]:
     """Independent torch generators for each random part of a run (excitation,
     validation data, predictor init, controller init), so changing one part's draws
@@ -58,117 +79,142 @@ def seed_generators(seed: int, n: int) -> list[torch.Generator]:
             for c in children]
 
 
-def stage_config(d: dict) -> StageConfig:
-    keys = StageConfig.__dataclass_fields__.keys()
-    return StageConfig(**{k: d[k] for k in keys if k in d})
+def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
+    """Seed ``seed``'s data and initial networks: the same draws whether it runs alone or
+    in a population."""
+    g_exc, g_val, g_pred, g_ctrl = seed_generators(seed, 4)
+    robot, exc, dtype = parts.robot, parts.excitation, cfg.torch_dtype
+    data = exc.generate(robot, g_exc, dtype=dtype)
+    val = exc.generate(robot, g_val, n_sequences=cfg.validation_sequences, dtype=dtype)
+    scaling = Scaling.from_design(exc.u_range, exc.box, robot.Ts, robot.L, q_data=data.q)
+    predictor = parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
+    controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
+    traj, cc = parts.trajectory, cfg.controller
+    if hasattr(traj, "batch"):
+        # a random draw of references, one per training robot; evaluate on the first
+        ref_train, q0_train, ref = traj.batch(robot.Ts, run_seed=seed, dtype=dtype)
+        q0 = q0_train[0]
+    else:
+        n_steps = int(round(cc.train_periods * traj.period / robot.Ts))
+        ref = ref_train = traj.reference(n_steps, robot.Ts, lookahead=max(8, cc.horizon + 2), dtype=dtype)
+        q0 = torch.tensor(traj.start_pose(), dtype=dtype)
+        q0_train = _start_poses(q0, cc.train_robots, cc.start_noise, g_ctrl)
+    return Member(seed, data, val, predictor, controller, ref_train, q0_train, ref, q0)
 
 
-def run_training(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = False) -> dict:
-    """One training run, or with ``cfg['population'] = N > 1`` a population of N
-    independently seeded runs (see :func:`mobile_nn.population.run_population`)."""
-    n = int(cfg.get("population", 1) or 1)
-    if n < 1:
-        raise ValueError(f"population must be an integer >= 1, got {cfg.get('population')!r}")
-    if n > 1:
-        from .population import run_population
-
-        return run_population(parts, cfg, out_dir, resume=resume)
-    return run_single(parts, cfg, out_dir, resume=resume)
+def _start_poses(q0: torch.Tensor, n: int, noise, gen: torch.Generator) -> torch.Tensor:
+    """The nominal start pose, plus n-1 copies offset by Gaussian noise (std per component)."""
+    if n <= 1:
+        return q0
+    std = torch.as_tensor(list(noise), dtype=q0.dtype)
+    offsets = torch.randn((n - 1, 3), generator=gen, dtype=q0.dtype) * std
+    return torch.cat((q0[None], q0 + offsets), dim=0)
 
 
-def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = False) -> dict:
+def _stack(xs: list[torch.Tensor], stacked: bool) -> torch.Tensor:
+    return torch.stack(xs) if stacked else xs[0]
+
+
+def _data(ds: list[ExcitationData], stacked: bool) -> ExcitationData:
+    return ExcitationData(_stack([d.u for d in ds], stacked), _stack([d.q for d in ds], stacked),
+                          ds[0].trials)
+
+
+def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool = False) -> dict:
     """Run identification and controller training, evaluate, write every output.
 
     Each stage writes crash-safe checkpoints under ``out_dir/checkpoints``; with
     ``resume=True`` finished stages are loaded and an interrupted one continues from its
-    last checkpoint, giving the same numbers as an uninterrupted run. Returns the metrics
-    dict (also written to ``out_dir/metrics.json``, with ``status`` ok, diverged or error).
+    last checkpoint. Returns the metrics dict (also written to ``out_dir/metrics.json``,
+    with ``status`` ok, diverged or error); a population's holds member 0's metrics plus
+    ``population.*`` (see :func:`write_population`).
     """
     out = Path(out_dir)
     t_start = time.perf_counter()
-    torch.set_num_threads(int(cfg.get("threads", 1)))
-    ckernels.set_mode(cfg.get("kernels", "auto"))
-    dtype = DTYPES[cfg.get("dtype", "float64")]
-    progress = bool(cfg.get("progress", True))
-    g_exc, g_val, g_pred, g_ctrl = seed_generators(cfg["seed"], 4)
-    robot = parts.robot
-    ident = cfg["identification"]
-    ccfg = cfg["controller"]
-    every = int((cfg.get("checkpoint") or {}).get("every", 25))
-    kill = (cfg.get("debug") or {}).get("kill_after")
-    logger = Logger(None)  # the run's own is opened once the first stage's data exist
-    timing = {}
-    metrics: dict = {"seed": int(cfg["seed"]), "status": "ok"}
+    torch.set_num_threads(cfg.threads)
+    stacked = cfg.population > 1
+    logger = Logger(out / "tb")
+    timing: dict = {}
+    metrics: dict = {"seed": cfg.seed, "status": "ok"}
+    per_seed: list[dict] = [{"seed": s, "status": "ok"} for s in cfg.seeds]
 
-    def stage(name, model, train):
+    def log(tag: str, values: list[float], step: int) -> None:
+        logger.scalar(tag, values[0], step)  # member 0's curve under the single run's tag
+        if stacked and all(map(math.isfinite, values)):
+            name = tag.split("/", 1)[1]
+            for stat, f in (("mean", np.mean), ("min", np.min), ("max", np.max)):
+                logger.scalar(f"population/{name}_{stat}", float(f(values)), step)
+
+    def stage(name: str, members: Members, train) -> StageResult:
         """Run (or, on resume, reload or continue) one training stage."""
+        kill = cfg.kill_after
         kill_ep = int(kill.split(":")[1]) if kill and kill.split(":")[0] == name else None
-        ck = StageCheckpoint(out / "checkpoints" / f"{name}.pt", every, resume, kill_ep)
+        ck = StageCheckpoint(out / "checkpoints" / f"{name}.pt", cfg.checkpoint_every, resume, kill_ep)
         saved = ck.load()
         if saved is not None and saved.get("done"):
-            model.load_state_dict(saved["state_dict"])
-            res = StageResult(history=list(saved["history"]), best_epoch=int(saved["best_epoch"]),
-                              best_mse=float(saved["best_mse"]))
-            res.model_history = list(saved.get("model_history", []))
-            return res
+            members.load_state_dict(saved["state_dict"])
+            return StageResult(members.n, history=saved["history"], best_epoch=saved["best_epoch"],
+                               best_mse=saved["best_mse"], model_history=saved.get("model_history", []))
         t = time.perf_counter()
         res = train(ck)
         timing[name] = time.perf_counter() - t
-        ck.save(len(res.history) - 1, model, None, res, done=True)
+        ck.save(len(res.history[0]) - 1, members, None, res, done=True)
         return res
 
     try:
-        # ---------------------------------------------------------------- identification
         t = time.perf_counter()
-        data = parts.excitation.generate(robot, g_exc, dtype=dtype)
-        timing["excitation"] = time.perf_counter() - t
-        # the validation sequences (their own generator; first needed after identification)
-        # and the TensorBoard writer are made on the second core while identification runs
-        # (its TorchScript releases the GIL); started after the training data, whose
-        # Python-side work they would otherwise slow down
-        pool = ThreadPoolExecutor(1, thread_name_prefix="validation-data")
-        val_job = pool.submit(parts.excitation.generate, robot, g_val,
-                              n_sequences=int(cfg.get("validation_sequences", 1)), dtype=dtype)
-        pool.shutdown(wait=False)  # the worker ends with its one job; val_job.result() waits for it
-        logger = Logger(out / "tb")
-        scaling = Scaling.from_design(parts.excitation.u_range, parts.excitation.box, robot.Ts, robot.L,
-                                      q_data=data.q)
-        predictor = parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
-        sp = stage("series_parallel", predictor, lambda ck: train_predictor(
-            predictor, data, stage_config(ident["series_parallel"]), parallel=False, stage="series_parallel",
-            log=logger.scalar, progress=progress, checkpoint=ck))
-        metrics["predictor.series_parallel_mse_stage1"] = sp.final_mse if math.isfinite(sp.final_mse) else \
-            predictor_mse(predictor, data, parallel=False)
-        par = stage("parallel", predictor, lambda ck: train_predictor(
-            predictor, data, stage_config(ident["parallel"]), parallel=True, stage="parallel",
-            log=logger.scalar, progress=progress, checkpoint=ck))
-        metrics.update(predictor_metrics(predictor, data, val_job.result()))
+        ms = [build_member(parts, cfg, s) for s in cfg.seeds]
+        timing["setup"] = time.perf_counter() - t
+        data, val = _data([m.data for m in ms], stacked), _data([m.validation for m in ms], stacked)
+        preds = Members([m.predictor for m in ms], stacked)
+        ctrls = Members([m.controller for m in ms], stacked)
+
+        # ---------------------------------------------------------------- identification
+        sp = stage("series_parallel", preds, lambda ck: train_predictor(
+            preds, data, cfg.series_parallel, parallel=False, stage="series_parallel", log=log,
+            progress=cfg.progress, checkpoint=ck))
+        stage1 = preds.per_member(predictor_mse(preds, data, parallel=False))
+        par = stage("parallel", preds, lambda ck: train_predictor(
+            preds, data, cfg.parallel, parallel=True, stage="parallel", log=log, progress=cfg.progress,
+            checkpoint=ck))
+        for i, m in enumerate(predictor_metrics(preds, data, val)):
+            per_seed[i].update(m, **{"predictor.series_parallel_mse_stage1": stage1[i]})
 
         # ---------------------------------------------------------------- controller
-        controller, ref_train, q0_train, ref, q0 = controller_setup(parts, cfg, scaling, g_ctrl, dtype)
-        metrics.update(jacobian_metrics(predictor, robot, ref))
-        before = {k: v.clone() for k, v in predictor.state_dict().items()}
-        ctrl = stage("controller", controller, lambda ck: train_controller(
-            controller, predictor, robot, ref_train, q0_train, stage_config(ccfg),
-            frame=ccfg.get("frame", "exact"), jacobian=ccfg.get("jacobian", "predictor"),
-            log=logger.scalar, progress=progress, checkpoint=ck, horizon=int(ccfg.get("horizon", 1))))
-        if getattr(ctrl, "target_reached_unix", None) is not None:
+        for i, m in enumerate(ms):
+            per_seed[i].update(jacobian_metrics(preds.member(i), parts.robot, m.ref))
+        before = preds.state_dict()
+        cc = cfg.controller
+        ctrl = stage("controller", ctrls, lambda ck: train_controller(
+            ctrls, preds, parts.robot, _stack([m.ref_train.q_ext for m in ms], stacked),
+            _stack([m.q0_train for m in ms], stacked), ms[0].ref_train.n_steps, cc.stage, frame=cc.frame,
+            jacobian=cc.jacobian, log=log, progress=cfg.progress, checkpoint=ck, horizon=cc.horizon))
+        if ctrl.target_reached_unix is not None:
             timing["target_reached_unix"] = ctrl.target_reached_unix
-        if not all(torch.equal(before[k], v) for k, v in predictor.state_dict().items()):
+        if not all(torch.equal(before[k], v) for k, v in preds.state_dict().items()):
             raise RuntimeError("the predictor changed during controller training; it must stay frozen")
 
         # ---------------------------------------------------------------- evaluation
         t = time.perf_counter()
-        em, ro = evaluate_controller(controller, predictor, robot, ref, q0, ctrl)
-        metrics.update(em)
+        ros = evaluate_controllers(ctrls, preds, parts.robot, ms, ctrl, per_seed)
         timing["evaluation"] = time.perf_counter() - t
 
         # ---------------------------------------------------------------- outputs
-        save_outputs(out, predictor, controller, robot, ref, ro)
-        if cfg.get("figures", True):
+        if stacked:
+            write_population(out, cfg.seeds, preds, ctrls, parts.robot, ms, ros, per_seed)
+        else:
+            save_outputs(out, preds.module, ctrls.module, parts.robot, ms[0].ref, ros[0])
+        if cfg.figures:
             t = time.perf_counter()
-            _figures(out, logger, robot, data, predictor, sp, par, ctrl, ref, ro)
+            figures(out, logger, parts.robot, ms[0].data, preds.member(0), sp.history[0], par.history[0],
+                    ctrl.history[0], ms[0].ref, ros[0])
             timing["figures"] = time.perf_counter() - t
+        metrics.update({k: v for k, v in per_seed[0].items() if k != "seed"})
+        if stacked:
+            metrics["status"] = "ok" if all(m["status"] == "ok" for m in per_seed) else "diverged"
+            metrics.update({"population.size": cfg.population, "population.seeds": cfg.seeds})
+            metrics.update(summarise(per_seed))
+            metrics["population.per_seed"] = per_seed
     except Exception as e:
         metrics.update(failure_metrics(e))
         raise
@@ -176,12 +222,12 @@ def run_single(parts: Parts, cfg: dict, out_dir: str | Path, resume: bool = Fals
         timing["total"] = time.perf_counter() - t_start
         metrics.update({f"timing_s.{k}": v for k, v in timing.items()})
         if "tracking.mse" in metrics:
-            for k, v in metrics.items():
-                if k.startswith(("tracking.", "predictor.", "controller.")) and isinstance(v, float):
-                    logger.scalar(k.replace(".", "/", 1), v, 0)
-            logger.hparams(flat_hparams(_hparam_view(cfg)),
-                           {k.replace(".", "/", 1): v for k, v in metrics.items()
-                            if k.startswith(("tracking.", "predictor.", "controller."))})
+            prefixes = ("tracking.", "predictor.", "controller.", "population.tracking.")
+            shown = {k.replace(".", "/", 1): v for k, v in metrics.items()
+                     if k.startswith(prefixes) and isinstance(v, (int, float)) and not isinstance(v, bool)}
+            for k, v in shown.items():
+                logger.scalar(k, v, 0)
+            logger.hparams(cfg.hparams, shown)
         logger.close()
         write_json(out / "metrics.json", metrics)
     return metrics
@@ -194,76 +240,68 @@ def failure_metrics(e: Exception) -> dict:
     return {"status": "error", "error": f"{type(e).__name__}: {e}"}
 
 
-def predictor_metrics(predictor: Predictor, data, val) -> dict:
-    """The identified predictor's ``predictor.*`` metrics on its training and validation data."""
-    m = {
-        "predictor.series_parallel_mse": predictor_mse(predictor, data, parallel=False),
-        "predictor.parallel_mse": predictor_mse(predictor, data, parallel=True),
-        "predictor.validation_series_parallel_mse": predictor_mse(predictor, val, parallel=False),
-        "predictor.validation_parallel_mse": predictor_mse(predictor, val, parallel=True),
-        "predictor.n_patterns": data.n_patterns,
-        "predictor.excitation_trials": data.trials,
-    }
-    if hasattr(predictor, "context_gain"):
-        m["predictor.context_gain_max"] = float(predictor.context_gain().max())
-    return m
+def predictor_metrics(preds: Members, data: ExcitationData, val: ExcitationData) -> list[dict]:
+    """The identified predictors' ``predictor.*`` metrics on their training and validation data."""
+    cols = {"predictor.series_parallel_mse": predictor_mse(preds, data, parallel=False),
+            "predictor.parallel_mse": predictor_mse(preds, data, parallel=True),
+            "predictor.validation_series_parallel_mse": predictor_mse(preds, val, parallel=False),
+            "predictor.validation_parallel_mse": predictor_mse(preds, val, parallel=True)}
+    cols = {k: preds.per_member(v) for k, v in cols.items()}
+    rows = []
+    for i in range(preds.n):
+        m = {k: v[i] for k, v in cols.items()}
+        m.update({"predictor.n_patterns": data.u[..., 0].numel() // preds.n, "predictor.excitation_trials": data.trials})
+        p = preds.member(i)
+        if hasattr(p, "context_gain"):
+            m["predictor.context_gain_max"] = float(p.context_gain().max())
+        rows.append(m)
+    return rows
 
 
-def jacobian_metrics(predictor: Predictor, robot: Unicycle, ref) -> dict:
+def jacobian_metrics(predictor: Predictor, robot: Unicycle, ref: Reference) -> dict:
     """How well the predictor's d q_m / d u, the sensitivity the controller is trained
     through (eq. 38-41), matches the plant's own along the reference: the relative
     Frobenius error ||J_pred - J_plant|| / ||J_plant|| per step, with the predictor driven
     by the reference's wheel speeds from the reference poses. The one-step MSE does not
     measure this, and a controller trained through a wrong sensitivity goes wrong."""
-    from .robot import body_to_wheels
-
     n = ref.n_steps
     q = ref.q
     u = body_to_wheels(torch.stack((ref.v[:n], ref.omega[:n]), -1), robot.L).to(q.dtype)
-    _, (q_in, *state) = predictor.record_states(u, q)
-    with torch.enable_grad():
-        u = u.clone().requires_grad_(True)
-        q_m, _ = predictor.step(u, q_in, tuple(state))
-        rows = [torch.autograd.grad(q_m[:, i].sum(), u, retain_graph=i < 2)[0] for i in range(3)]
-    J = torch.stack(rows, -2)  # each prediction depends on its own step's u only
+    with torch.no_grad():
+        _, (q_in, *state) = predictor.record_states(u, q)
+
+    def one(u_k, q_k, *s):  # each prediction depends on its own step's u only
+        return predictor.step(u_k, q_k, s)[0]
+
+    J = torch.func.vmap(torch.func.jacrev(one))(u, q_in, *state)
     Jp = robot.jacobian_u(q_in)
-    err = (torch.linalg.matrix_norm(J - Jp) / torch.linalg.matrix_norm(Jp)).double()
+    err = (torch.linalg.matrix_norm(J - Jp) / torch.linalg.matrix_norm(Jp)).detach().double()
     return {"predictor.jacobian_rel_error_median": float(err.median()),
             "predictor.jacobian_rel_error_max": float(err.max())}
 
 
-def controller_setup(parts: Parts, cfg: dict, scaling: Scaling, g_ctrl: torch.Generator, dtype):
-    """The controller at its initial weights and what it trains and is evaluated on:
-    (controller, training reference, training start poses, evaluation reference, q(0))."""
-    traj, robot, ccfg = parts.trajectory, parts.robot, cfg["controller"]
-    controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
-    if hasattr(traj, "batch"):
-        # a random draw of references, one per training robot; evaluate on member 0
-        ref_train, q0_train, ref = traj.batch(robot.Ts, run_seed=int(cfg["seed"]), dtype=dtype)
-        q0 = q0_train[0]
-    else:
-        n_steps = int(round(float(ccfg.get("train_periods", 1)) * traj.period / robot.Ts))
-        lookahead = max(8, int(ccfg.get("horizon", 1)) + 2)
-        ref = ref_train = traj.reference(n_steps, robot.Ts, lookahead=lookahead, dtype=dtype)
-        q0 = torch.tensor(traj.start_pose(), dtype=dtype)
-        q0_train = _start_poses(q0, int(ccfg.get("train_robots", 1)), ccfg.get("start_noise", [0, 0, 0]),
-                                g_ctrl)
-    return controller, ref_train, q0_train, ref, q0
-
-
-def evaluate_controller(controller: Controller, predictor: Predictor, robot: Unicycle, ref, q0, ctrl) -> tuple:
-    """The trained controller's closed loop from q(0): (``controller.*`` and ``tracking.*``
-    metrics, rollout); ``status`` is set to diverged when the rollout is not finite."""
-    ro = closed_loop(controller, robot, ref, q0)
-    q_m, _ = predictor.record_states(ro.u, ro.q)
-    m: dict = {"controller.train_mse": float(pose_sq_error(ref.q[1:], q_m).mean()),
-               "controller.best_epoch": ctrl.best_epoch, "controller.epochs": len(ctrl.history)}
-    tm = tracking_metrics(ref.q, ro.q, ro.u, period_steps=ref.period_steps)
-    finite = tm.pop("finite", True)
-    m.update({f"tracking.{k}": v for k, v in tm.items()})
-    if not finite:
-        m["status"] = "diverged"
-    return m, ro
+def evaluate_controllers(ctrls: Members, preds: Members, robot: Unicycle, ms: list[Member], res: StageResult,
+                         per_seed: list[dict]) -> list:
+    """Each trained controller's closed loop from its q(0), with its predictor beside it:
+    adds ``controller.*`` and ``tracking.*`` to ``per_seed``; ``status`` is set to
+    diverged when a rollout is not finite. Returns the rollouts."""
+    stacked = ctrls.stacked
+    ref = ms[0].ref
+    with torch.no_grad():
+        ro = call(lambda c, p, q_ref, q0: rollout(c, robot, q_ref, q0, ref.n_steps, predictor=p), [ctrls, preds],
+                  _stack([m.ref.q_ext for m in ms], stacked), _stack([m.q0 for m in ms], stacked))
+    ros = []
+    for i, m in enumerate(ms):
+        r = type(ro)(*(x[i] if stacked else x for x in (ro.q, ro.u, ro.u_prev, ro.q_m)))
+        ros.append(r)
+        row = per_seed[i]
+        row.update({"controller.train_mse": float(pose_sq_error(m.ref.q[1:], r.q_m).mean()),
+                    "controller.best_epoch": res.best_epoch[i], "controller.epochs": len(res.history[i])})
+        tm = tracking_metrics(m.ref.q, r.q, r.u, period_steps=m.ref.period_steps)
+        if not tm.pop("finite", True):
+            row["status"] = "diverged"
+        row.update({f"tracking.{k}": v for k, v in tm.items()})
+    return ros
 
 
 def save_outputs(out: Path, predictor, controller, robot: Unicycle, ref, ro) -> None:
@@ -274,46 +312,50 @@ def save_outputs(out: Path, predictor, controller, robot: Unicycle, ref, ro) -> 
              u=ro.u.numpy(), u_cmd=ro.u.numpy(), q_measured=ro.q.numpy(), Ts=robot.Ts, L=robot.L)
 
 
-def _start_poses(q0: torch.Tensor, n: int, noise, gen: torch.Generator) -> torch.Tensor:
-    """The nominal start pose, plus n-1 copies offset by Gaussian noise (std per component)."""
-    if n <= 1:
-        return q0
-    std = torch.as_tensor(list(noise), dtype=q0.dtype)
-    offsets = torch.randn((n - 1, 3), generator=gen, dtype=q0.dtype) * std
-    return torch.cat((q0[None], q0 + offsets), dim=0)
+def write_population(out: Path, seeds: list[int], preds: Members, ctrls: Members, robot, ms, ros, per_seed) -> None:
+    """A population's files::
+
+        members/<i>/            member i's metrics.json, predictor.pt, controller.pt, rollout.npz
+        predictor.pt            member 0's models (what evaluate.py / export.py load)
+        controller.pt, rollout.npz
+        population_models.pt    {"seeds": [...], "predictor": [payload...], "controller": [...]}
+    """
+    ps, cs = [preds.member(i) for i in range(preds.n)], [ctrls.member(i) for i in range(ctrls.n)]
+    for i in range(preds.n):
+        mdir = out / "members" / str(i)
+        save_outputs(mdir, ps[i], cs[i], robot, ms[i].ref, ros[i])
+        write_json(mdir / "metrics.json", per_seed[i])
+    for name in ("predictor.pt", "controller.pt", "rollout.npz"):
+        shutil.copyfile(out / "members" / "0" / name, out / name)
+    buf = io.BytesIO()
+    torch.save({"seeds": seeds, "predictor": [checkpoint_payload(p) for p in ps],
+                "controller": [checkpoint_payload(c) for c in cs]}, buf)
+    atomic_write_bytes(out / "population_models.pt", buf.getvalue())
 
 
-def _hparam_view(cfg: dict) -> dict:
-    keep = ("seed", "predictor", "controller", "identification", "excitation", "trajectory", "robot")
-    return {k: cfg[k] for k in keep if k in cfg}
-
-
-def _figures(out, logger, robot, data, predictor, sp, par, ctrl, ref, ro):
-    from . import plotting as P
-
-    fig_dir = out / "figures"
+def figures(out, logger, robot, data, predictor, sp_history, par_history, ctrl_history, ref, ro) -> None:
+    """The paper's figures 5-11 for one member, as PNGs and in TensorBoard."""
     Ts, L = robot.Ts, robot.L
     u0, q0 = data.u[0], data.q[0]
-    sp_pred, _ = predictor.record_states(u0, q0)
-    par_pred, _ = predictor.record_states(u0, None, q0=q0[0], parallel=True)
+    with torch.no_grad():
+        sp_pred, _ = predictor.record_states(u0, q0)
+        par_pred, _ = predictor.record_states(u0, None, q0=q0[0], parallel=True)
     figs = {
-        "fig05_excitation": P.excitation_figure(u0.numpy(), Ts, L),
-        "fig06_predictor_series_parallel": P.predictor_figure(
+        "fig05_excitation": plotting.excitation_figure(u0.numpy(), Ts, L),
+        "fig06_predictor_series_parallel": plotting.predictor_figure(
             q0.numpy(), sp_pred.numpy(), Ts, "Fig. 6: predictor (series-parallel) vs robot"),
-        "fig07_mse": P.mse_figure({"series-parallel": sp.history, "parallel": par.history,
-                                   "controller (tracking)": ctrl.history},
-                                  {"series-parallel": PAPER["predictor.series_parallel_mse"],
-                                   "parallel": PAPER["predictor.parallel_mse"],
-                                   "controller (tracking)": PAPER["controller.train_mse"]}),
-        "fig08_predictor_parallel": P.predictor_figure(
+        "fig07_mse": plotting.mse_figure({"series-parallel": sp_history, "parallel": par_history,
+                                          "controller (tracking)": ctrl_history},
+                                         {"series-parallel": PAPER["predictor.series_parallel_mse"],
+                                          "parallel": PAPER["predictor.parallel_mse"],
+                                          "controller (tracking)": PAPER["controller.train_mse"]}),
+        "fig08_predictor_parallel": plotting.predictor_figure(
             q0.numpy(), par_pred.numpy(), Ts, "Fig. 8: predictor (parallel, free run) vs robot"),
-        "fig09_tracking": P.tracking_figure(ref.q.numpy(), ro.q.numpy(), Ts),
-        "fig10_controls": P.controls_figure(ro.u.numpy(), Ts, L),
-        "fig11_errors": P.errors_figure(ref.q.numpy(), ro.q.numpy(), Ts),
+        "fig09_tracking": plotting.tracking_figure(ref.q.numpy(), ro.q.numpy(), Ts),
+        "fig10_controls": plotting.controls_figure(ro.u.numpy(), Ts, L),
+        "fig11_errors": plotting.errors_figure(ref.q.numpy(), ro.q.numpy(), Ts),
     }
-    import matplotlib.pyplot as plt
-
     for name, fig in figs.items():
-        P.save_figure(fig, fig_dir / f"{name}.png")
+        plotting.save_figure(fig, out / "figures" / f"{name}.png")
         logger.figure(f"figures/{name}", fig)
         plt.close(fig)

@@ -6,9 +6,11 @@ control sample, ``step(pose, t) -> (VR, VL)``. The policy keeps the previous con
 predictor's context state and, with ``adapt=True``, goes on adapting the controller online
 through the frozen predictor (the :class:`~mobile_nn.tracking.NeuralTracker` rule).
 
-:func:`export_torchscript` and :func:`export_onnx` write the controller, features and MLP
-fused into one graph ``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)``, plus the predictor's
-step, for use without this package (``scripts/export.py`` is the command line).
+:func:`export` writes the controller, features and MLP fused into one graph
+``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)``, plus the predictor's step, for use without
+this package (``scripts/export.py`` is the command line): as ``torch.export`` programs
+(:func:`export_pt2`, the default), as ONNX through the dynamo-based exporter
+(:func:`export_onnx`), or as legacy TorchScript (:func:`export_torchscript`).
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import dataclasses
 import importlib
 import io
 import json
+import logging
 import math
 import warnings
 from pathlib import Path
@@ -36,9 +39,11 @@ from .trajectories import TRAJECTORIES, Reference, Trajectory
 from . import trajectories as _trajectories
 
 __all__ = ["Policy", "load_policy", "load_models", "build_trajectory", "ControllerGraph",
-           "export_torchscript", "export_onnx", "EXPORT_FORMATS", "INPUT_NAMES", "PREDICTOR_INPUT_NAMES"]
+           "export", "export_pt2", "export_onnx", "export_torchscript", "EXPORT_FORMATS", "INPUT_NAMES",
+           "PREDICTOR_INPUT_NAMES"]
 
-EXPORT_FORMATS = ("torchscript", "onnx")
+#: ``pt2`` (torch.export, the default), ``onnx`` (dynamo exporter), ``torchscript`` (legacy)
+EXPORT_FORMATS = ("pt2", "onnx", "torchscript")
 #: inputs of the exported controller graph, in order
 INPUT_NAMES = ("pose", "q_ref1", "q_ref2", "u_prev")
 #: inputs and outputs of the exported predictor step
@@ -394,6 +399,17 @@ class ControllerGraph(nn.Module):
         return q_next, hco_next, h_next
 
 
+class _PredictorStep(nn.Module):
+    """:meth:`ControllerGraph.predict` as a ``forward`` (torch.export and the ONNX exporter
+    take one method), holding only the predictor, so that its program has only its weights."""
+
+    def __init__(self, predictor: Predictor):
+        super().__init__()
+        self.predictor = predictor
+
+    forward = ControllerGraph.predict
+
+
 def _export_copy(policy: Policy, dtype: torch.dtype | None, with_predictor: bool) -> ControllerGraph:
     dtype = dtype or policy.dtype
     c = copy.deepcopy(policy.controller).to(dtype).eval()
@@ -417,6 +433,29 @@ def _examples(graph: ControllerGraph, batch: int, seed: int = 0):
         H = graph.predictor.hidden
         pred = (r(batch, 2), r(batch, 3), r(batch, H), torch.tanh(r(batch, H)))
     return ctrl, pred
+
+
+def _programs(policy: Policy, path: str | Path, dtype, predictor: bool, fmt: str, suffix: str):
+    """The eager graph, its metadata and one ``(file, module, example inputs, input names,
+    output names)`` per exported program: the controller in ``path`` and, if there is a
+    predictor, its step in ``<stem>.predictor<suffix>`` beside it."""
+    graph = _export_copy(policy, dtype, predictor)
+    ctrl, pred = _examples(graph, 2)
+    path = Path(path)
+    md = export_metadata(policy, graph, fmt)
+    jobs = [(path, graph, ctrl, list(INPUT_NAMES), ["u"])]
+    if pred is not None:
+        ppath = path.with_name(path.stem + ".predictor" + suffix)
+        md["predictor_file"] = ppath.name
+        jobs.append((ppath, _PredictorStep(graph.predictor).eval(), pred, list(PREDICTOR_INPUT_NAMES),
+                     list(PREDICTOR_OUTPUT_NAMES)))
+    return graph, md, jobs
+
+
+def _dynamic_batch(args) -> tuple:
+    """``dynamic_shapes`` making dimension 0 of every input one shared batch size."""
+    batch = torch.export.Dim("batch")
+    return tuple({0: batch} for _ in args)
 
 
 def _trajectory_description(policy: Policy) -> dict | None:
@@ -464,10 +503,55 @@ def _check_graph(run, graph: ControllerGraph, what: str) -> None:
                 raise RuntimeError(f"exported {what} predictor differs from the PyTorch one by {err:.3g}")
 
 
+def _numpy(out):
+    return out.numpy() if isinstance(out, torch.Tensor) else [o.numpy() for o in out]
+
+
+def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = None,
+               predictor: bool = True) -> list[Path]:
+    """``torch.export`` programs saved with ``torch.export.save`` (the default format).
+
+    torch.export takes one method per program and ``torch.export.save`` one program per
+    file, so there are two files: ``path`` holds the fused controller ``(pose, q_ref1,
+    q_ref2, u_prev) -> u`` and, if the run has a predictor and ``predictor`` is true,
+    ``<stem>.predictor.pt2`` beside it holds the predictor step ``(u, q_in, hco, h) ->
+    (q_next, hco_next, h_next)``. Inputs are (B, n) with a dynamic batch size B. Both carry
+    the export metadata as the extra file ``mobile_nn.json``; to use them::
+
+        extra = {"mobile_nn.json": ""}
+        controller = torch.export.load("policy.pt2", extra_files=extra).module()
+        metadata = json.loads(extra["mobile_nn.json"])  # "predictor_file": the step's file
+
+    Returns:
+        The files written (after checking that they load and agree with PyTorch).
+    """
+    graph, md, jobs = _programs(policy, path, dtype, predictor, "pt2", ".pt2")
+    blobs, loaded = [], {}
+    for (out, module, args, _, _), method in zip(jobs, ("forward", "predict")):
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's own FutureWarnings from inside export/save
+            ep = torch.export.export(module, args, dynamic_shapes=_dynamic_batch(args))
+            buf = io.BytesIO()
+            torch.export.save(ep, buf, extra_files={"mobile_nn.json": json.dumps(md, indent=1)})
+            buf.seek(0)
+            loaded[method] = torch.export.load(buf).module()  # check the bytes that will be written
+        blobs.append((out, buf.getvalue()))
+
+    def run(method, args):
+        with torch.no_grad():
+            return _numpy(loaded[method](*args))
+
+    _check_graph(run, graph, "pt2")
+    for out, blob in blobs:
+        atomic_write_bytes(out, blob)
+    return [out for out, _ in blobs]
+
+
 def export_torchscript(policy: Policy, path: str | Path, dtype: torch.dtype | None = None,
                        predictor: bool = True) -> list[Path]:
-    """One TorchScript file: ``forward`` = the fused controller and, if the run has a
-    predictor, ``predict`` = its step; metadata as the extra file ``mobile_nn.json``
+    """Legacy format (torch.jit is deprecated; prefer :func:`export_pt2`): one TorchScript
+    file with ``forward`` = the fused controller and, if the run has a predictor,
+    ``predict`` = its step; metadata as the extra file ``mobile_nn.json``
     (``torch.jit.load(path, _extra_files={"mobile_nn.json": ""})``). Batched inputs (B, n)."""
     graph = _export_copy(policy, dtype, predictor)
     ctrl, pred = _examples(graph, 2)
@@ -475,101 +559,76 @@ def export_torchscript(policy: Policy, path: str | Path, dtype: torch.dtype | No
     if pred is not None:
         inputs["predict"] = pred
     with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore")  # TracerWarning and torch.jit's DeprecationWarning
         traced = torch.jit.trace_module(graph, inputs, check_trace=True)
 
     def run(method, args):
-        out = getattr(traced, method)(*args)
-        return out.numpy() if isinstance(out, torch.Tensor) else [o.numpy() for o in out]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return _numpy(getattr(traced, method)(*args))
 
     _check_graph(run, graph, "TorchScript")
     md = export_metadata(policy, graph, "torchscript")
     buf = io.BytesIO()
-    torch.jit.save(traced, buf, _extra_files={"mobile_nn.json": json.dumps(md, indent=1)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.save(traced, buf, _extra_files={"mobile_nn.json": json.dumps(md, indent=1)})
     path = Path(path)
     atomic_write_bytes(path, buf.getvalue())
     return [path]
 
 
-def _onnx_symbolics():
-    """Symbolic functions the legacy (TorchScript-based) ONNX exporter lacks or gets
-    wrong for float64: ``mT`` (transpose of the last two axes) and the angle wrap
-    ``atan2(sin a, cos a)``, exported as ``a - 2 pi round(a / 2 pi)`` (the same value up to
-    rounding; onnxruntime has no float64 Atan)."""
-    from torch.onnx import symbolic_helper as sh
-    from torch.onnx import symbolic_opset9 as op9
+def _onnx_translations() -> dict:
+    """ONNX translations overriding the exporter's: torchlib's ``aten::scalar_tensor``
+    (which the exporter wraps Python scalars in) makes a float32 constant and casts it, so
+    float64 graphs would see the 2 pi of the angle wrap rounded to float32 (~1e-7 rad off
+    per turn); this one makes the constant in its own dtype."""
+    import onnx_ir as ir
+    from onnxscript import opset18 as op
 
-    def mT(g, self):
-        r = sh._get_tensor_rank(self)
-        if r is None:
-            raise RuntimeError("ONNX export: mT of a tensor of unknown rank")
-        perm = list(range(r))
-        perm[-1], perm[-2] = perm[-2], perm[-1]
-        return g.op("Transpose", self, perm_i=perm)
+    def scalar_tensor(s: float, dtype: int = 1, layout: str = "", device: str = "", pin_memory: bool = False):
+        return op.Constant(value=ir.tensor(s, dtype=ir.DataType(1 if dtype == -1 else dtype)))
 
-    def atan2(g, y, x):
-        yn, xn = y.node(), x.node()
-        if (yn.kind() == "onnx::Sin" and xn.kind() == "onnx::Cos"
-                and next(yn.inputs()).unique() == next(xn.inputs()).unique()):
-            a = next(yn.inputs())
-            st = sh._try_get_scalar_type(a)
-            tdt = torch.float32 if st is not None and st.dtype() == torch.float32 else torch.float64
-            two_pi = g.op("Constant", value_t=torch.tensor(2.0 * math.pi, dtype=tdt))
-            return g.op("Sub", a, g.op("Mul", g.op("Round", g.op("Div", a, two_pi)), two_pi))
-        return op9.atan2(g, y, x)
-
-    return {"aten::mT": mT, "aten::atan2": atan2}
+    return {torch.ops.aten.scalar_tensor.default: scalar_tensor}
 
 
 def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = None,
-                predictor: bool = True, opset: int = 17) -> list[Path]:
-    """Two ONNX files (opset 17): ``path`` holds the fused controller (inputs pose, q_ref1,
-    q_ref2, u_prev; output u), ``<stem>.predictor.onnx`` beside it the predictor step
-    (inputs u, q_in, hco, h; outputs q_next, hco_next, h_next), if the run has one and
-    ``predictor`` is true. The batch axis is dynamic; export metadata is in each model's
-    ``metadata_props["mobile_nn"]`` (JSON)."""
+                predictor: bool = True, opset: int = 18) -> list[Path]:
+    """ONNX through the dynamo-based exporter (``torch.onnx.export(..., dynamo=True)``).
+
+    Two files (default opset 18, the exporter's lowest native one): ``path`` holds the
+    fused controller (inputs pose, q_ref1, q_ref2, u_prev; output u), ``<stem>.predictor.onnx``
+    beside it the predictor step (inputs u, q_in, hco, h; outputs q_next, hco_next, h_next),
+    if the run has one and ``predictor`` is true. The batch axis is dynamic; export metadata
+    is in each model's ``metadata_props["mobile_nn"]`` (JSON). With onnxruntime installed the
+    files are run and compared with PyTorch before they are written.
+    """
     try:
         import onnx
+        import onnxscript  # noqa: F401  (the dynamo exporter's translation library)
     except ImportError:
-        raise ImportError("ONNX export needs the onnx package: pip install 'mobile-nn[onnx]'") from None
-    graph = _export_copy(policy, dtype, predictor)
-    ctrl, pred = _examples(graph, 2)
-    path = Path(path)
-    md = export_metadata(policy, graph, "onnx")
-    jobs = [(path, graph, ctrl, list(INPUT_NAMES), ["u"])]
-    if pred is not None:
-        ppath = path.with_name(path.stem + ".predictor.onnx")
-        md["predictor_file"] = ppath.name
-
-        class _Step(nn.Module):
-            def __init__(self, g):
-                super().__init__()
-                self.g = g
-
-            def forward(self, u, q_in, hco, h):
-                return self.g.predict(u, q_in, hco, h)
-
-        jobs.append((ppath, _Step(graph).eval(), pred, list(PREDICTOR_INPUT_NAMES), list(PREDICTOR_OUTPUT_NAMES)))
+        raise ImportError("ONNX export needs the onnx and onnxscript packages: "
+                          "pip install 'mobile-nn[onnx]' onnxscript") from None
+    graph, md, jobs = _programs(policy, path, dtype, predictor, "onnx", ".onnx")
     blobs = []
-    symbolics = _onnx_symbolics()
-    for name, fn in symbolics.items():
-        torch.onnx.register_custom_op_symbolic(name, fn, opset)
+    log = logging.getLogger("torch.onnx")
+    level = log.level
+    log.setLevel(logging.ERROR)  # the exporter logs a warning per missing torchvision op
     try:
         for out, module, args, in_names, out_names in jobs:
-            buf = io.BytesIO()
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                torch.onnx.export(module, args, buf, dynamo=False, opset_version=opset, input_names=in_names,
-                                  output_names=out_names, dynamic_axes={n: {0: "batch"} for n in in_names + out_names})
-            model = onnx.load_from_string(buf.getvalue())
+                prog = torch.onnx.export(module, args, dynamo=True, opset_version=opset, input_names=in_names,
+                                         output_names=out_names, dynamic_shapes=_dynamic_batch(args),
+                                         custom_translation_table=_onnx_translations(), verbose=False)
+            model = prog.model_proto
             model.producer_name = "mobile-nn"
             entry = model.metadata_props.add()
             entry.key, entry.value = "mobile_nn", json.dumps(md)
             onnx.checker.check_model(model)
             blobs.append((out, model.SerializeToString()))
     finally:
-        for name in symbolics:
-            torch.onnx.unregister_custom_op_symbolic(name, opset)
+        log.setLevel(level)
     try:
         import onnxruntime as ort
     except ImportError:
@@ -590,13 +649,16 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
     return [out for out, _ in blobs]
 
 
-def export(policy: Policy, path: str | Path, fmt: str = "torchscript", dtype: str | None = None,
+_EXPORTERS = {"pt2": export_pt2, "onnx": export_onnx, "torchscript": export_torchscript}
+
+
+def export(policy: Policy, path: str | Path, fmt: str = "pt2", dtype: str | None = None,
            predictor: bool = True) -> list[Path]:
-    """Export in ``fmt`` (one of :data:`EXPORT_FORMATS`); returns the files written."""
+    """Export in ``fmt`` (one of :data:`EXPORT_FORMATS`; ``torchscript`` is legacy);
+    returns the files written."""
     if fmt not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
     dtypes = {"float64": torch.float64, "float32": torch.float32, None: None}
     if dtype not in dtypes:
         raise ValueError(f"dtype must be float64 or float32, got {dtype!r}")
-    fn = export_torchscript if fmt == "torchscript" else export_onnx
-    return fn(policy, path, dtype=dtypes[dtype], predictor=predictor)
+    return _EXPORTERS[fmt](policy, path, dtype=dtypes[dtype], predictor=predictor)

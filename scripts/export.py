@@ -1,12 +1,15 @@
 """Export a trained run's controller (and predictor) for use without this package.
 
-    python scripts/export.py run=<run dir> [format=torchscript|onnx] [out=<file>]
+    python scripts/export.py run=<run dir> [format=pt2|onnx|torchscript] [out=<file>]
                              [dtype=float64|float32] [predictor=true|false]
 
-torchscript: one file; ``forward(pose, q_ref1, q_ref2, u_prev) -> (B, 2)`` wheel speeds and
-``predict(u, q_in, hco, h) -> (q_next, hco, h)``, metadata in the extra file mobile_nn.json.
-onnx (opset 17): the controller in ``out`` and the predictor step in ``<stem>.predictor.onnx``.
-Default out: <run>/policy_ts.pt (torchscript) or <run>/controller.onnx (onnx).
+pt2 (default): torch.export programs saved with torch.export.save; ``out`` holds the
+controller ``(pose, q_ref1, q_ref2, u_prev) -> (B, 2)`` wheel speeds and
+``<stem>.predictor.pt2`` the predictor step ``(u, q_in, hco, h) -> (q_next, hco, h)``, each
+with the metadata as the extra file mobile_nn.json (``torch.export.load(out).module()``).
+onnx (dynamo exporter, opset 18): the same two programs as ``out`` and ``<stem>.predictor.onnx``.
+torchscript (legacy): one file with both as methods ``forward`` and ``predict``.
+Default out: <run>/policy.pt2, <run>/controller.onnx or <run>/policy_ts.pt.
 Exit codes: 0 ok, 2 bad arguments, 3 a missing or unusable run/checkpoint.
 """
 import sys
@@ -15,7 +18,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 KEYS = ("run", "format", "out", "dtype", "predictor")
-DEFAULT_OUT = {"torchscript": "policy_ts.pt", "onnx": "controller.onnx"}
+#: format -> default file name in the run directory (in mobile_nn.policy.EXPORT_FORMATS order)
+DEFAULT_OUT = {"pt2": "policy.pt2", "onnx": "controller.onnx", "torchscript": "policy_ts.pt"}
 BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 
 
@@ -36,7 +40,7 @@ def parse(argv):
         args[key] = val
     if not args.get("run"):
         raise UsageError("run=<run dir> is required")
-    fmt = args.setdefault("format", "torchscript")
+    fmt = args.setdefault("format", "pt2")
     if fmt not in DEFAULT_OUT:
         raise UsageError(f"format={fmt!r}: choose one of {', '.join(DEFAULT_OUT)}")
     if args.get("dtype") not in (None, "float64", "float32"):

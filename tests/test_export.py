@@ -1,40 +1,62 @@
-"""scripts/export.py: TorchScript and ONNX files that reproduce the PyTorch controller."""
+"""scripts/export.py and mobile_nn.policy.export: torch.export (.pt2), ONNX and legacy
+TorchScript files that reproduce the PyTorch controller and predictor step."""
 from __future__ import annotations
 
 import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from mobile_nn.policy import INPUT_NAMES, PREDICTOR_INPUT_NAMES, load_policy  # noqa: E402
+from mobile_nn.checkpoint import save_checkpoint  # noqa: E402
+from mobile_nn.models.elman import ModifiedElman  # noqa: E402
+from mobile_nn.models.mlp import MLPController  # noqa: E402
+from mobile_nn.policy import INPUT_NAMES, PREDICTOR_INPUT_NAMES, build_trajectory, export, load_policy  # noqa: E402
 from mobile_nn.robot import Unicycle  # noqa: E402
+from mobile_nn.scaling import Scaling  # noqa: E402
 
 EXPORT = REPO / "scripts" / "export.py"
 TOL = 1e-6
-# torch 2.13 marks torch.jit as deprecated in favour of torch.export; loading is what we test
-pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
+LEMNISCATE = {"_target_": "mobile_nn.trajectories.Lemniscate", "period": 10.0, "amplitude_x": 0.75,
+              "amplitude_y": 1.0, "centre": [0.75, 0.0], "q0": [0.75, -0.1, 1.5707963267948966]}
 
 
-def export(*args, timeout=300) -> subprocess.CompletedProcess:
+def export_cli(*args, timeout=300) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
     return subprocess.run([sys.executable, str(EXPORT), *map(str, args)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
-def recorded(policy_run):
+def run_dir(tmp_path_factory) -> Path:
+    """A run directory as scripts/train.py leaves it, built from seeded untrained networks
+    (what is tested is the export, not the training; and it keeps these tests off the
+    trainer)."""
+    d = tmp_path_factory.mktemp("export") / "run"
+    d.mkdir()
+    sc = Scaling.from_design((-0.4, 0.4), [[-1.0, -1.5, -4.0], [2.5, 1.5, 4.0]], 0.1, 0.306)
+    save_checkpoint(d / "controller.pt", MLPController(sc, generator=torch.Generator().manual_seed(1)))
+    save_checkpoint(d / "predictor.pt", ModifiedElman(sc, generator=torch.Generator().manual_seed(2)))
+    cfg = {"robot": {"_target_": "mobile_nn.robot.Unicycle", "L": 0.306, "Ts": 0.1}, "trajectory": LEMNISCATE}
+    (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    return d
+
+
+@pytest.fixture(scope="module")
+def recorded(run_dir):
     """100 controller inputs of a closed-loop run (perturbed start, so the error is not
     tiny) with the PyTorch outputs, and the predictor's inputs/states along it."""
-    pol = load_policy(policy_run)
+    pol = load_policy(run_dir)
     plant = Unicycle(L=pol.L, Ts=pol.Ts)
     q = torch.tensor(pol.start_pose, dtype=torch.float64) + torch.tensor([0.1, -0.08, 0.3], dtype=torch.float64)
     pol.reset(q)
@@ -61,45 +83,72 @@ def recorded(policy_run):
             "policy": pol}
 
 
-# ---------------------------------------------------------------- TorchScript
-def test_torchscript_matches_pytorch(policy_run, recorded, tmp_path):
-    out = tmp_path / "policy.pt"
-    proc = export(f"run={policy_run}", "format=torchscript", f"out={out}")
-    assert proc.returncode == 0, proc.stderr
-    assert out.is_file() and str(out) in proc.stdout
-    extra = {"mobile_nn.json": ""}
-    m = torch.jit.load(str(out), _extra_files=extra)
-    md = json.loads(extra["mobile_nn.json"])
-    assert md["format"] == "torchscript" and md["Ts"] == pytest.approx(0.1) and md["L"] == pytest.approx(0.306)
-    assert md["inputs"] == list(INPUT_NAMES) and md["predictor"]["hidden"] == recorded["policy"].predictor.hidden
-    from mobile_nn.policy import build_trajectory
+def _check_predictor_step(step, recorded, hidden):
+    """``step(u, q_in, hco, h) -> (q_next, hco, h)`` (torch tensors) against the recorded run."""
+    u, q_in, hco_in, h_in = recorded["pred_in"]
+    q_next, hco, h = step(u, q_in, hco_in, h_in)
+    assert float((q_next - recorded["pred_out"]).abs().max()) <= TOL
+    torch.testing.assert_close(hco[:-1], hco_in[1:], rtol=0, atol=TOL)
+    torch.testing.assert_close(h[:-1], h_in[1:], rtol=0, atol=TOL)
+    zeros = torch.zeros(1, hidden, dtype=torch.float64)  # one robot, from the initial state
+    q1, _, _ = step(u[:1], q_in[:1], zeros, zeros)
+    assert float((q1[0] - recorded["pred_out"][0]).abs().max()) <= TOL
 
-    assert build_trajectory(md["trajectory"]) == recorded["policy"].trajectory  # enough to rebuild it
+
+# ---------------------------------------------------------------- pt2 (torch.export)
+def test_pt2_matches_pytorch(run_dir, recorded, tmp_path):
+    out = tmp_path / "policy.pt2"
+    proc = export_cli(f"run={run_dir}", "format=pt2", f"out={out}")
+    assert proc.returncode == 0, proc.stderr
+    ppath = tmp_path / "policy.predictor.pt2"
+    assert proc.stdout.split() == [str(out), str(ppath)]
+    extra = {"mobile_nn.json": ""}
+    m = torch.export.load(out, extra_files=extra).module()
+    md = json.loads(extra["mobile_nn.json"])
+    pol = recorded["policy"]
+    assert md["format"] == "pt2" and md["Ts"] == pytest.approx(0.1) and md["L"] == pytest.approx(0.306)
+    assert md["inputs"] == list(INPUT_NAMES) and md["predictor"]["hidden"] == pol.predictor.hidden
+    assert md["predictor_file"] == ppath.name and md["dtype"] == "float64"
+    assert build_trajectory(md["trajectory"]) == pol.trajectory  # enough to rebuild it
     x = recorded["inputs"]
     with torch.no_grad():
         got = m(*(x[n] for n in INPUT_NAMES))
         assert got.shape == (100, 2)
         assert float((got - recorded["u"]).abs().max()) <= TOL
-        for i in (0, 37, 99):  # one robot (B = 1)
+        for i in (0, 37, 99):  # one robot (B = 1): the batch size is not baked in
             one = m(*(x[n][i:i + 1] for n in INPUT_NAMES))
             assert float((one[0] - recorded["u"][i]).abs().max()) <= TOL
-        # the predictor step, as a second method, on the states recorded along the run
-        q_next, hco, h = m.predict(*recorded["pred_in"])
-        assert float((q_next - recorded["pred_out"]).abs().max()) <= TOL
-        q1, hco1, h1 = m.predict(recorded["pred_in"][0][:1], recorded["pred_in"][1][:1],
-                                 torch.zeros(1, md["predictor"]["hidden"], dtype=torch.float64),
-                                 torch.zeros(1, md["predictor"]["hidden"], dtype=torch.float64))
-        assert float((q1[0] - recorded["pred_out"][0]).abs().max()) <= TOL
-        torch.testing.assert_close(hco[:-1], recorded["pred_in"][2][1:], rtol=0, atol=TOL)
-        torch.testing.assert_close(h[:-1], recorded["pred_in"][3][1:], rtol=0, atol=TOL)
+        extra = {"mobile_nn.json": ""}
+        step = torch.export.load(ppath, extra_files=extra).module()
+        assert json.loads(extra["mobile_nn.json"]) == md
+        _check_predictor_step(step, recorded, md["predictor"]["hidden"])
 
 
-def test_torchscript_float32(policy_run, recorded, tmp_path):
-    out = tmp_path / "policy32.pt"
-    proc = export(f"run={policy_run}", f"out={out}", "dtype=float32", "predictor=false")
+def test_pt2_batch_dimension_is_dynamic(run_dir, tmp_path):
+    pol = load_policy(run_dir)
+    (out,) = export(pol, tmp_path / "c.pt2", predictor=False)
+    ep = torch.export.load(out)
+    shapes = [n.meta["val"].shape for n in ep.graph.nodes if n.op == "placeholder" and n.name in INPUT_NAMES]
+    assert len(shapes) == 4 and all(isinstance(s[0], torch.SymInt) for s in shapes)
+    assert len({str(s[0]) for s in shapes}) == 1  # one batch size shared by the four inputs
+    m = ep.module()
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for B in (1, 3, 257):
+            x = [torch.randn(B, 3 if n != "u_prev" else 2, generator=g, dtype=torch.float64) for n in INPUT_NAMES]
+            want = pol.controller(pol.controller.features(*x))
+            assert float((m(*x) - want).abs().max()) <= TOL
+
+
+def test_pt2_float32(run_dir, recorded, tmp_path):
+    out = tmp_path / "policy32.pt2"
+    proc = export_cli(f"run={run_dir}", f"out={out}", "dtype=float32", "predictor=false")
     assert proc.returncode == 0, proc.stderr
-    m = torch.jit.load(str(out))
-    assert not hasattr(m, "predict")
+    assert proc.stdout.split() == [str(out)]  # no predictor file
+    extra = {"mobile_nn.json": ""}
+    m = torch.export.load(out, extra_files=extra).module()
+    md = json.loads(extra["mobile_nn.json"])
+    assert md["dtype"] == "float32" and "predictor" not in md and "predictor_file" not in md
     x = {n: v.float() for n, v in recorded["inputs"].items()}
     with torch.no_grad():
         got = m(*(x[n] for n in INPUT_NAMES))
@@ -107,19 +156,24 @@ def test_torchscript_float32(policy_run, recorded, tmp_path):
     assert float((got.double() - recorded["u"]).abs().max()) <= 1e-4
 
 
-# ---------------------------------------------------------------- ONNX
-def test_onnx_matches_pytorch(policy_run, recorded, tmp_path):
+# ---------------------------------------------------------------- ONNX (dynamo exporter)
+def test_onnx_matches_pytorch(run_dir, recorded, tmp_path):
     onnx = pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
     out = tmp_path / "controller.onnx"
-    proc = export(f"run={policy_run}", "format=onnx", f"out={out}")
+    proc = export_cli(f"run={run_dir}", "format=onnx", f"out={out}")
     assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""  # the exporter's progress and warnings are kept quiet
     ppath = tmp_path / "controller.predictor.onnx"
-    assert out.is_file() and ppath.is_file()
+    assert proc.stdout.split() == [str(out), str(ppath)]
     model = onnx.load(str(out))
-    assert any(o.domain in ("", "ai.onnx") and o.version == 17 for o in model.opset_import)
+    assert any(o.domain in ("", "ai.onnx") and o.version == 18 for o in model.opset_import)
     md = json.loads({p.key: p.value for p in model.metadata_props}["mobile_nn"])
-    assert md["predictor_file"] == ppath.name and md["Ts"] == pytest.approx(0.1)
+    assert md["format"] == "onnx" and md["predictor_file"] == ppath.name and md["Ts"] == pytest.approx(0.1)
+    assert build_trajectory(md["trajectory"]) == recorded["policy"].trajectory
+    for v in (*model.graph.input, *model.graph.output):  # the batch axis is symbolic everywhere
+        assert v.type.tensor_type.shape.dim[0].dim_param, v
     s = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     assert [i.name for i in s.get_inputs()] == list(INPUT_NAMES)
     x = {n: v.numpy() for n, v in recorded["inputs"].items()}
@@ -129,76 +183,112 @@ def test_onnx_matches_pytorch(policy_run, recorded, tmp_path):
     (one,) = s.run(None, {n: v[5:6] for n, v in x.items()})
     assert np.abs(one[0] - recorded["u"].numpy()[5]).max() <= TOL
     p = ort.InferenceSession(str(ppath), providers=["CPUExecutionProvider"])
-    feeds = dict(zip(PREDICTOR_INPUT_NAMES, (a.numpy() for a in recorded["pred_in"])))
-    q_next, hco, h = p.run(None, feeds)
-    assert np.abs(q_next - recorded["pred_out"].numpy()).max() <= TOL
+    assert [i.name for i in p.get_inputs()] == list(PREDICTOR_INPUT_NAMES)
+
+    def step(*args):
+        return [torch.from_numpy(a) for a in p.run(None, dict(zip(PREDICTOR_INPUT_NAMES, (a.numpy() for a in args))))]
+
+    _check_predictor_step(step, recorded, md["predictor"]["hidden"])
 
 
-def test_onnx_angle_wrap_agrees_far_from_zero(policy_run, tmp_path):
-    """The exported wrap of the heading error (no float64 Atan in onnxruntime) equals
-    atan2(sin, cos) for headings wound up by many turns."""
+def test_onnx_angle_wrap_agrees_far_from_zero(run_dir, tmp_path):
+    """The exported wrap of the heading error equals the PyTorch one for headings wound up
+    by many turns (its 2 pi constant is kept in float64, not rounded to float32)."""
     pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
     from mobile_nn.policy import export_onnx
 
-    pol = load_policy(policy_run)
+    pol = load_policy(run_dir)
     out = tmp_path / "c.onnx"
-    export_onnx(pol, out, predictor=False)
+    assert export_onnx(pol, out, predictor=False) == [out]
     g = torch.Generator().manual_seed(3)
     B = 200
     pose = torch.randn(B, 3, generator=g, dtype=torch.float64)
     pose[:, 2] += torch.linspace(-60, 60, B, dtype=torch.float64)
     r1 = pose + 0.1 * torch.randn(B, 3, generator=g, dtype=torch.float64)
-    r1[:, 2] += torch.linspace(-9, 9, B, dtype=torch.float64)
+    r1[:, 2] += torch.linspace(-90, 90, B, dtype=torch.float64)
     r2 = r1 + 0.05 * torch.randn(B, 3, generator=g, dtype=torch.float64)
     up = torch.rand(B, 2, generator=g, dtype=torch.float64)
     with torch.no_grad():
         want = pol.controller(pol.controller.features(pose, r1, r2, up)).numpy()
     s = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     (got,) = s.run(None, dict(zip(INPUT_NAMES, (a.numpy() for a in (pose, r1, r2, up)))))
-    assert np.abs(got - want).max() <= TOL
+    assert np.abs(got - want).max() <= 1e-12
 
 
-# ---------------------------------------------------------------- the command line
+# ---------------------------------------------------------------- legacy TorchScript
+def test_torchscript_legacy(run_dir, recorded, tmp_path):
+    out = tmp_path / "policy_ts.pt"
+    proc = export_cli(f"run={run_dir}", "format=torchscript", f"out={out}")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [str(out)]
+    extra = {"mobile_nn.json": ""}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated in torch 2.13
+        m = torch.jit.load(str(out), _extra_files=extra)
+        md = json.loads(extra["mobile_nn.json"])
+        assert md["format"] == "torchscript" and md["predictor"]["hidden"] == recorded["policy"].predictor.hidden
+        x = recorded["inputs"]
+        with torch.no_grad():
+            assert float((m(*(x[n] for n in INPUT_NAMES)) - recorded["u"]).abs().max()) <= TOL
+            _check_predictor_step(m.predict, recorded, md["predictor"]["hidden"])
+
+
+# ---------------------------------------------------------------- errors and the command line
+@pytest.mark.parametrize("kwargs, msg", [
+    ({"fmt": "tflite"}, "format must be one of pt2, onnx, torchscript, got 'tflite'"),
+    ({"dtype": "int8"}, "dtype must be float64 or float32, got 'int8'"),
+])
+def test_export_bad_arguments(run_dir, tmp_path, kwargs, msg):
+    with pytest.raises(ValueError) as e:
+        export(load_policy(run_dir), tmp_path / "x", **kwargs)
+    assert str(e.value) == msg
+    assert not any(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("args, code, msg", [
     ((), 2, "run=<run dir> is required"),
     (("run",), 2, "key=value"),
-    (("run=X", "format=tflite"), 2, "format='tflite'"),
+    (("run=X", "format=tflite"), 2, "format='tflite': choose one of pt2, onnx, torchscript"),
     (("run=X", "colour=red"), 2, "unknown argument 'colour'"),
     (("run=X", "dtype=int8"), 2, "dtype='int8'"),
     (("run=X", "predictor=maybe"), 2, "predictor='maybe'"),
 ])
 def test_bad_arguments(args, code, msg):
-    proc = export(*args)
+    proc = export_cli(*args)
     assert proc.returncode == code
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and msg in lines[0], proc.stderr
 
 
-def test_missing_or_broken_run(tmp_path, policy_run):
-    proc = export(f"run={tmp_path / 'nope'}")
+def test_missing_or_broken_run(tmp_path, run_dir):
+    proc = export_cli(f"run={tmp_path / 'nope'}")
     assert proc.returncode == 3
     assert proc.stderr.strip().splitlines() == [f"error: run directory not found: {tmp_path / 'nope'}"]
     d = tmp_path / "broken"
     d.mkdir()
-    (d / "config.yaml").write_bytes((policy_run / "config.yaml").read_bytes())
+    (d / "config.yaml").write_bytes((run_dir / "config.yaml").read_bytes())
     (d / "controller.pt").write_bytes(b"\x00garbage")
-    proc = export(f"run={d}")
+    proc = export_cli(f"run={d}")
     assert proc.returncode == 3
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "controller.pt" in lines[0]
 
 
 def test_help():
-    proc = export("--help")
-    assert proc.returncode == 0 and "format=torchscript|onnx" in proc.stdout
+    proc = export_cli("--help")
+    assert proc.returncode == 0 and "format=pt2|onnx|torchscript" in proc.stdout
 
 
-def test_default_output_path(policy_run, tmp_path):
+def test_default_format_and_output_path(run_dir, tmp_path):
     d = tmp_path / "run"
     d.mkdir()
     for name in ("controller.pt", "predictor.pt", "config.yaml"):
-        (d / name).write_bytes((policy_run / name).read_bytes())
-    proc = export(f"run={d}")
+        (d / name).write_bytes((run_dir / name).read_bytes())
+    proc = export_cli(f"run={d}")
     assert proc.returncode == 0, proc.stderr
-    assert (d / "policy_ts.pt").is_file()
+    assert proc.stdout.split() == [str(d / "policy.pt2"), str(d / "policy.predictor.pt2")]
+    extra = {"mobile_nn.json": ""}
+    torch.export.load(d / "policy.pt2", extra_files=extra)
+    assert json.loads(extra["mobile_nn.json"])["format"] == "pt2"

@@ -10,7 +10,9 @@ model:
   init_scale: 0.5
 epochs: 500                # one epoch = one pass over the reference from q(0)
 lr: 0.015
-optimizer: adam
+optimizer:
+  _target_: torch.optim.Adam
+  _partial_: true
 mode: batched              # batched | per_pattern (one SGD step per control step, the paper)
 schedule: cosine
 lr_final: 0.02

@@ -12,7 +12,9 @@ predictor:
 controller:
   epochs: 5329
   lr: 0.1
-  optimizer: sgd
+  optimizer:
+    _target_: torch.optim.SGD
+    _partial_: true
   mode: per_pattern
   schedule: constant
   lr_final: 1.0

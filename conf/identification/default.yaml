@@ -1,17 +1,22 @@
 # Offline identification: series-parallel, then parallel (eq. 14).
 series_parallel:
-  epochs: 100              # each epoch: record the context states, then L-BFGS on all patterns
+  epochs: 30               # each epoch: record the context states, then updates_per_epoch steps on all patterns
   lr: 1.0
-  optimizer: lbfgs         # adam | sgd | lbfgs
-  mode: batched            # batched | per_pattern (the paper's rule)
+  optimizer:               # Levenberg-Marquardt: one damped Gauss-Newton solve per step, per member
+    _target_: mobile_nn.lm.LevenbergMarquardt
+    _partial_: true
+    damping: 0.01
+  mode: batched            # batched | per_pattern (the paper's rule; needs a first-order optimiser)
   schedule: constant
   lr_final: 1.0
   keep_best: true
-  updates_per_epoch: 20    # L-BFGS iterations per epoch
+  updates_per_epoch: 5     # optimiser steps per epoch
 parallel:
   epochs: 100
   lr: 0.0005
-  optimizer: adam
+  optimizer:
+    _target_: torch.optim.Adam
+    _partial_: true
   mode: batched
   schedule: constant
   lr_final: 1.0

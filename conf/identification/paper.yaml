@@ -2,7 +2,9 @@
 series_parallel:
   epochs: 1900
   lr: 0.1
-  optimizer: sgd
+  optimizer:
+    _target_: torch.optim.SGD
+    _partial_: true
   mode: per_pattern
   schedule: constant
   lr_final: 1.0
@@ -11,7 +13,9 @@ series_parallel:
 parallel:
   epochs: 3357
   lr: 0.1
-  optimizer: sgd
+  optimizer:
+    _target_: torch.optim.SGD
+    _partial_: true
   mode: per_pattern
   schedule: constant
   lr_final: 1.0

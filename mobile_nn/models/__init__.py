@@ -1,4 +1,7 @@
 """Networks: predictors (models of the robot) and controllers."""
+from ..checkpoint import load_into
+from ..errors import CheckpointError
+from ..scaling import Scaling
 from .base import Controller, Predictor
 from .elman import ModifiedElman
 from .gru import GRUPredictor
@@ -11,10 +14,6 @@ __all__ = ["Controller", "Predictor", "ModifiedElman", "GRUPredictor", "NARXPred
 
 def from_checkpoint(payload: dict, path="checkpoint"):
     """Rebuild a model from a checkpoint's plain metadata and load its weights."""
-    from ..checkpoint import load_into
-    from ..errors import CheckpointError
-    from ..scaling import Scaling
-
     meta = payload.get("metadata") or {}
     kind = meta.get("kind")
     builders = {"elman": (ModifiedElman, ("hidden", "activation", "target", "features", "name")),

@@ -20,50 +20,6 @@ def bipolar(x: torch.Tensor) -> torch.Tensor:
 ACTIVATIONS = {"bipolar": bipolar, "logistic": torch.sigmoid, "tanh": torch.tanh}
 
 
-def script(fn):
-    """``torch.jit.script`` without its deprecation warning, run without the profiling
-    executor (TorchScript removes the Python interpreter from the per-step loops here; the
-    scripted functions are plain aten ops, so they give the eager ops' numbers)."""
-    import warnings
-
-    import functools
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        scripted = torch.jit.script(fn)
-
-    @functools.wraps(fn)
-    def run(*args):
-        # the plain TorchScript interpreter: the profiling executor's warm-up (profiling
-        # runs, then re-optimising the graph) costs more than it saves on these tiny-tensor
-        # loops, which have nothing for it to fuse on the CPU
-        with torch.jit.optimized_execution(False):
-            return scripted(*args)
-
-    run.scripted = scripted
-    return run
-
-
-def script_class(cls, interface: bool = False):
-    """``torch.jit.script`` (``interface``: ``torch.jit.interface``) of a class, as a
-    decorator, without the deprecation warning; names in its methods resolve in the module
-    that applies it (``_frames_up``)."""
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return torch.jit.interface(cls) if interface else torch.jit.script(cls, _frames_up=1)
-
-
-def mm1(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """x (..., K) @ w (K, N), computed as a batched matmul with a batch of one.
-
-    torch rounds a small product differently in ``mm`` and ``bmm``; a population trains
-    its stacked members with ``bmm``, so the single models use it too, and member i then
-    computes exactly what the single run with its seed computes."""
-    return (x.reshape(1, -1, x.shape[-1]) @ w.unsqueeze(0)).reshape(x.shape[:-1] + (w.shape[-1],))
-
-
 def get_activation(name: str):
     if name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r}; known: {', '.join(ACTIVATIONS)}")
@@ -113,10 +69,9 @@ class Predictor(nn.Module, abc.ABC):
         """Plain-type description saved beside the weights (and checked on load)."""
         return {}
 
-    @torch.no_grad()
     def record_states(self, u: torch.Tensor, q: torch.Tensor | None, q0: torch.Tensor | None = None,
                       parallel: bool = False) -> tuple[torch.Tensor, list[State]]:
-        """Run over a sequence without gradients.
+        """Run over a sequence (with autograd or without: the caller's context decides).
 
         Args:
             u: (..., T, 2) wheel speeds.

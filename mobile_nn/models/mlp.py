@@ -1,12 +1,11 @@
 """The feedforward kinematics neural controller of eq. 27-31 (figure 4): an MLP 8-11-2."""
 from __future__ import annotations
 
-import math
-
 import torch
 
+from ..robot import wrap_angle
 from ..scaling import Scaling
-from .base import Controller, get_activation, mm1, register_scaling, uniform_
+from .base import Controller, get_activation, register_scaling, uniform_
 from .elman import pose_features
 
 __all__ = ["MLPController", "INPUTS", "error_features"]
@@ -27,17 +26,14 @@ def error_features(q: torch.Tensor, q_ref1: torch.Tensor, dref: torch.Tensor, un
                    d_scale2: torch.Tensor) -> torch.Tensor:
     """The ``error`` inputs: the body-frame error to q_r(k+1) and the body-frame reference
     increment ``dref`` = q_r(k+2) - q_r(k+1), scaled, then the scaled previous control
-    ``un``; one cos/sin of the heading (this runs every control step: few ops matter).
-    Plain aten ops, so the scripted loops of :mod:`mobile_nn.control` compile this same
-    function and compute the eager numbers bit for bit."""
+    ``un``; one cos/sin of the heading serves both rotations."""
     th = q[..., 2:3]
     c, s = torch.cos(th), torch.sin(th)
     d1 = q_ref1 - q
     d = torch.cat((d1, dref.expand_as(d1)), dim=-1)
     x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
     t1 = t[..., :1]
-    two_pi = 2.0 * math.pi  # robot.wrap_angle, written out for TorchScript
-    t = torch.cat((t1 - two_pi * torch.round(t1 / two_pi), t[..., 1:]), dim=-1)
+    t = torch.cat((wrap_angle(t1), t[..., 1:]), dim=-1)
     e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
     return torch.cat((e / d_scale2, un), dim=-1)
 
@@ -89,8 +85,8 @@ class MLPController(Controller):
         return error_features(q, q_ref1, q_ref2 - q_ref1, un, self.d_scale2)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        hc = self.act(mm1(z, self.V.mT) - self.Vb)
-        uff = mm1(hc, self.W.mT) - self.Wb
+        hc = self.act(z @ self.V.mT - self.Vb)
+        uff = hc @ self.W.mT - self.Wb
         return self.u_centre + self.u_scale * uff
 
     def metadata(self):

@@ -1,0 +1,83 @@
+"""Typed settings of a training run: what the library below the config edge sees.
+
+:mod:`mobile_nn.app` validates the composed Hydra config once and builds these; nothing
+below it reads a config dict.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from .optim import StageConfig
+
+__all__ = ["ControllerTraining", "RunConfig", "DTYPES"]
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+@dataclass(frozen=True)
+class ControllerTraining:
+    """How the controller is trained (the stage's optimiser settings in ``stage``).
+
+    Args:
+        stage: epochs, optimiser, schedule, chunks per epoch, keep-best, early stop.
+        frame: ``exact`` gradient of eq. 32, or eq. 42/48 as printed (``literal``).
+        jacobian: ``predictor`` (the paper) or ``plant`` (ablation: the true kinematics).
+        horizon: H-step predictive loss through the frozen model (1: the paper's greedy loss).
+        train_periods: reference periods per training rollout.
+        train_robots: robots per training rollout; the first starts at q(0).
+        start_noise: std of the other robots' start-pose offsets (m, m, rad).
+    """
+
+    stage: StageConfig = field(default_factory=StageConfig)
+    frame: str = "exact"
+    jacobian: str = "predictor"
+    horizon: int = 1
+    train_periods: float = 1.0
+    train_robots: int = 1
+    start_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One training run (``population`` > 1: that many seeds, ``seed``, ``seed + 1``, ...,
+    trained together as one batched run).
+
+    Args:
+        seed: the first member's seed.
+        population: members.
+        dtype: ``float64`` or ``float32``.
+        threads: torch intra-op threads.
+        progress: tqdm bars.
+        figures: write figures/ (and add them to TensorBoard).
+        validation_sequences: held-out excitation sequences.
+        checkpoint_every: epochs between stage checkpoints (0: end of stage only).
+        kill_after: fault injection for tests, ``"<stage>:<epoch>"``.
+        series_parallel, parallel: the identification stages.
+        controller: the controller's training.
+        hparams: the flat hyperparameters recorded in TensorBoard.
+    """
+
+    seed: int = 0
+    population: int = 1
+    dtype: str = "float64"
+    threads: int = 1
+    progress: bool = True
+    figures: bool = True
+    validation_sequences: int = 1
+    checkpoint_every: int = 25
+    kill_after: str | None = None
+    series_parallel: StageConfig = field(default_factory=StageConfig)
+    parallel: StageConfig = field(default_factory=StageConfig)
+    controller: ControllerTraining = field(default_factory=ControllerTraining)
+    hparams: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return DTYPES[self.dtype]
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.seed + i for i in range(self.population)]

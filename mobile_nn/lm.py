@@ -1,0 +1,115 @@
+"""Levenberg-Marquardt for least-squares training of small networks, one problem per member.
+
+torch.optim has no Levenberg-Marquardt, and its L-BFGS runs one line search for all the
+tensors it is given, so it would couple the members of a population. This optimiser is
+written once, on autograd: the Jacobian of the residuals comes from
+:func:`torch.func.jacfwd`, and each step is a damped Gauss-Newton solve. The update is a
+pure function of one member's parameters; a population runs it under ``vmap``, so every
+member gets its own damping, its own accept/reject and its own solve, in one batched call.
+It is the classic trainer of small networks in system identification (MATLAB's
+``trainlm``, Nørgaard's NNSYSID).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch.func import functional_call, jacfwd
+
+from .members import Members, _Apply
+
+__all__ = ["LevenbergMarquardt"]
+
+
+class LevenbergMarquardt:
+    """Minimises 0.5 |r(theta)|^2 for a residual function r of a model's parameters.
+
+    Each :meth:`step` linearises r at theta, solves
+    ``(J^T J + damping * diag(J^T J)) delta = -J^T r`` (Marquardt's scaling), and accepts
+    theta + lr * delta only if it lowers the loss; the damping then shrinks by
+    ``decrease``, otherwise it grows by ``increase`` (bounded by ``damping_min/max``).
+
+    Args:
+        params: the tensors it updates (a population's stacked ones, or one model's).
+        lr: scale of the accepted step (1: the full Gauss-Newton-Levenberg step).
+        damping: initial damping.
+        increase, decrease: damping factors after a rejected / accepted step.
+        damping_min, damping_max: bounds of the damping.
+    """
+
+    #: the trainers hand it residuals instead of a loss
+    needs_residuals = True
+
+    def __init__(self, params, lr: float = 1.0, damping: float = 1e-2, increase: float = 10.0,
+                 decrease: float = 0.3, damping_min: float = 1e-9, damping_max: float = 1e9):
+        for name, v in (("lr", lr), ("damping", damping), ("increase", increase), ("decrease", decrease),
+                        ("damping_min", damping_min), ("damping_max", damping_max)):
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if not (decrease < 1.0 < increase and damping_min <= damping <= damping_max):
+            raise ValueError("needs decrease < 1 < increase and damping_min <= damping <= damping_max")
+        self.params = list(params)
+        self.param_groups = [{"lr": float(lr)}]  # the trainers' schedules set lr here, as for torch.optim
+        self.damping, self.increase, self.decrease = float(damping), float(increase), float(decrease)
+        self.bounds = (float(damping_min), float(damping_max))
+        self.lam: torch.Tensor | None = None
+
+    def state_dict(self) -> dict:
+        return {"lam": self.lam, "lr": self.param_groups[0]["lr"]}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.lam = state["lam"]
+        self.param_groups[0]["lr"] = state["lr"]
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """Nothing to clear: no gradients are accumulated in .grad."""
+
+    @torch.no_grad()
+    def step(self, members: Members, residuals: Callable, *args, in_dims=0) -> torch.Tensor:
+        """One step for every member; ``residuals(model, *args)`` returns that model's
+        residual vector. Returns the loss 0.5 |r|^2 per member after the step."""
+        names = [k for k, v in members.params.items() if v.requires_grad]
+        fixed = {k: v for k, v in {**members.params, **members.buffers}.items() if k not in names}
+        if self.lam is None:
+            shape = (members.n,) if members.stacked else ()
+            self.lam = torch.full(shape, self.damping, dtype=members.params[names[0]].dtype)
+        lr, (lo, hi) = self.param_groups[0]["lr"], self.bounds
+        wrapper = _Apply([members.module])
+
+        def update(theta: dict, lam: torch.Tensor, *a):
+            consts = {k: v for k, v in theta.items() if k not in names}
+
+            def r(p: dict) -> torch.Tensor:
+                states = {"m.0." + k: v for k, v in {**p, **consts}.items()}
+                return functional_call(wrapper, states, (residuals, *a), strict=False).reshape(-1)
+
+            p0 = {k: theta[k] for k in names}
+            r0 = r(p0)
+            J = jacfwd(r)(p0)
+            Jf = torch.cat([J[k].reshape(r0.shape[0], -1) for k in names], 1)
+            A = Jf.mT @ Jf
+            d = A.diagonal()
+            d = torch.maximum(d, 1e-12 * d.max() + torch.finfo(d.dtype).tiny)
+            delta = torch.linalg.solve(A + torch.diag_embed(lam * d), -(Jf.mT @ r0))
+            new, o = {}, 0
+            for k in names:
+                n = p0[k].numel()
+                new[k] = p0[k] + lr * delta[o:o + n].reshape(p0[k].shape)
+                o += n
+            f0, f1 = 0.5 * (r0 * r0).sum(), 0.5 * (r(new) ** 2).sum()
+            ok = f1 < f0  # a NaN trial is never accepted
+            out = {k: torch.where(ok, new[k], p0[k]) for k in names}
+            lam = torch.where(ok, lam * self.decrease, lam * self.increase).clamp(lo, hi)
+            return out, lam, torch.where(ok, f1, f0)
+
+        theta = {**{k: members.params[k].detach() for k in names}, **fixed}
+        if members.stacked:
+            dims = (in_dims,) * len(args) if isinstance(in_dims, int) or in_dims is None else tuple(in_dims)
+            out, self.lam, loss = torch.vmap(update, in_dims=(0, 0, *dims))(theta, self.lam, *args)
+        else:
+            out, self.lam, loss = update(theta, self.lam, *args)
+        for k in names:
+            members.params[k].copy_(out[k])
+        return loss
+

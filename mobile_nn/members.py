@@ -1,0 +1,131 @@
+"""One model, or a population of models of one architecture, behind one interface.
+
+The trainers are written for one model: a function ``fn(model, *args)``. A population of
+P independently seeded models runs the same function under :func:`torch.func.vmap`, with
+the members' parameters and buffers stacked on a leading dimension
+(:func:`torch.func.stack_module_state` + :func:`torch.func.functional_call`, the PyTorch
+model-ensembling recipe). A single run is not stacked at all: its function is called on
+the module itself, so nothing is paid for the population's machinery.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Any, Callable, Sequence
+
+import torch
+from torch import nn
+from torch.func import functional_call, stack_module_state, vmap
+
+__all__ = ["Members", "call"]
+
+
+class _Apply(nn.Module):
+    """Holds the template modules, so that :func:`functional_call` can swap any of their
+    tensors for a member's while an arbitrary function of them runs (``forward`` alone
+    would not do: the trainers call ``step``, ``features`` and ``initial_state`` too)."""
+
+    def __init__(self, modules: Sequence[nn.Module]):
+        super().__init__()
+        self.m = nn.ModuleList(modules)
+
+    def forward(self, fn, *args):
+        return fn(*self.m, *args)
+
+
+class Members:
+    """P models of one architecture (P = 1: a plain single model).
+
+    Args:
+        models: the members, built with their own seeds. With ``stacked`` False there must
+            be exactly one, and its own parameters are trained in place.
+        stacked: stack the members' tensors on a leading dimension (a population).
+    """
+
+    def __init__(self, models: Sequence[nn.Module], stacked: bool | None = None):
+        models = list(models)
+        self.stacked = len(models) > 1 if stacked is None else bool(stacked)
+        if not self.stacked and len(models) != 1:
+            raise ValueError("an unstacked Members holds exactly one model")
+        self.n = len(models)
+        self.module = models[0] if not self.stacked else copy.deepcopy(models[0])
+        if self.stacked:
+            params, buffers = stack_module_state(models)
+            # stack_module_state's leaves follow each member's requires_grad
+            self.params = {k: v.detach().requires_grad_(models[0].get_parameter(k).requires_grad)
+                           for k, v in params.items()}
+            self.buffers = buffers
+        else:
+            self.params = dict(self.module.named_parameters())
+            self.buffers = dict(self.module.named_buffers())
+
+    # ------------------------------------------------------------------ access
+    def parameters(self) -> list[torch.Tensor]:
+        """The tensors an optimiser updates (stacked (P, ...) in a population)."""
+        return list(self.params.values())
+
+    def trainable(self) -> list[torch.Tensor]:
+        return [p for p in self.params.values() if p.requires_grad]
+
+    def freeze(self) -> None:
+        for p in self.params.values():
+            p.requires_grad_(False)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Parameters and buffers (stacked in a population), detached clones."""
+        return {k: v.detach().clone() for k, v in {**self.params, **self.buffers}.items()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        with torch.no_grad():
+            for k, v in {**self.params, **self.buffers}.items():
+                v.copy_(state[k])
+
+    def member(self, i: int) -> nn.Module:
+        """Member i as a plain module (a copy in a population; the model itself otherwise)."""
+        if not self.stacked:
+            return self.module
+        m = copy.deepcopy(self.module)
+        with torch.no_grad():
+            for k, v in {**self.params, **self.buffers}.items():
+                m.get_parameter(k).copy_(v[i]) if k in self.params else m.get_buffer(k).copy_(v[i])
+        return m
+
+    def per_member(self, x: torch.Tensor) -> list[float]:
+        """A per-member result ((P,) stacked, () otherwise) as a list of floats."""
+        return [float(v) for v in x.detach().reshape(-1)]
+
+    def mean(self, x: torch.Tensor) -> list[float]:
+        """Per-member mean of ``x`` over everything but the member dimension."""
+        return self.per_member(x.reshape(self.n, -1).mean(-1) if self.stacked else x.mean())
+
+    def take(self, snapshot: dict[str, torch.Tensor], which: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``snapshot`` with the members where ``which`` (P,) bool is set replaced by the
+        current state (keep-best bookkeeping per member)."""
+        cur = self.state_dict()
+        if not self.stacked:
+            return cur if bool(which.reshape(())) else snapshot
+        return {k: torch.where(which.reshape((-1,) + (1,) * (v.dim() - 1)), cur[k], v) for k, v in snapshot.items()}
+
+    def metadata(self) -> dict[str, Any]:
+        return self.module.metadata() if hasattr(self.module, "metadata") else {}
+
+
+def call(fn: Callable, members: Sequence[Members], *args, in_dims: Sequence[int | None] | int | None = 0):
+    """``fn(*models, *args)`` for every member of ``members`` (which must all be stacked or
+    all be single).
+
+    Stacked: ``vmap`` over the members' tensors and over ``args`` along ``in_dims``
+    (0: the arg has a member dimension in front, None: shared by all members); the
+    result has the member dimension in front. Single: a plain call.
+    """
+    if not members[0].stacked:
+        return fn(*[m.module for m in members], *args)
+    if isinstance(in_dims, int) or in_dims is None:
+        in_dims = (in_dims,) * len(args)
+    wrapper = _Apply([m.module for m in members])
+    names = [f"m.{i}." for i in range(len(members))]
+
+    def pure(states, *a):
+        return functional_call(wrapper, states, (fn, *a), strict=False)
+
+    states = {n + k: v for n, m in zip(names, members) for k, v in {**m.params, **m.buffers}.items()}
+    return vmap(pure, in_dims=(0, *in_dims))(states, *args)
