@@ -1,15 +1,15 @@
 """Per-step latency of one robot's control step: the eager ``Policy.step`` against the
-exported TorchScript controller called directly.
+exported torch.export (.pt2) controller called directly.
 
     python benchmarks/step_latency.py [run=<run dir>] [steps=10000] [out=<json>] [samples=false]
 
 Without run=, trains an ``experiment=smoke`` run into a temporary directory first. Both
 are timed in the same process, interleaved step by step inside one closed loop on the
-simulated robot (the eager policy's command drives the plant; the TorchScript module gets
+simulated robot (the eager policy's command drives the plant; the pt2 module gets
 the same pose, references and previous command). Timed: ``policy.step(pose, t)`` (pose as
 a Python list in, two floats out: what a robot loop calls) and ``module(pose, q_ref1,
 q_ref2, u_prev)`` on prepared (1, n) tensors. One intra-op thread. Writes the median of
-each, in microseconds, to benchmarks/results/step_latency.json (value = TorchScript median),
+each, in microseconds, to benchmarks/results/step_latency.json (value = pt2 median),
 with percentiles; ``samples=true`` adds every per-step timing (ns) under raw.*.samples_ns.
 """
 from __future__ import annotations
@@ -21,7 +21,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -52,16 +51,13 @@ def _train(run_dir: Path) -> None:
 
 
 def bench(run_dir: Path, steps: int, tmp: Path, samples: bool = False) -> dict:
-    from mobile_nn.policy import export_torchscript, load_policy
+    from mobile_nn.policy import export_pt2, load_policy
     from mobile_nn.robot import Unicycle
 
     torch.set_num_threads(1)
     policy = load_policy(run_dir)
-    ts_path = tmp / "policy_ts.pt"
-    export_torchscript(policy, ts_path)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is "deprecated" in torch 2.13
-        module = torch.jit.load(str(ts_path))
+    (pt2_path,) = export_pt2(policy, tmp / "policy.pt2", predictor=False)
+    module = torch.export.load(pt2_path).module()
     plant = Unicycle(L=policy.L, Ts=policy.Ts)
     dtype = policy.dtype
     q = torch.tensor(policy.start_pose, dtype=dtype)
@@ -69,7 +65,7 @@ def bench(run_dir: Path, steps: int, tmp: Path, samples: bool = False) -> dict:
     policy._cover(WARMUP + steps + 2)  # sample the reference once, outside the timed loop
     qe = policy.reference.q_ext
     u_prev = torch.zeros(1, 2, dtype=dtype)
-    t_eager, t_ts = [], []
+    t_eager, t_pt2 = [], []
     mismatch = 0.0
     perf = time.perf_counter_ns
     with torch.no_grad():
@@ -81,16 +77,16 @@ def bench(run_dir: Path, steps: int, tmp: Path, samples: bool = False) -> dict:
             b = perf()
             pose_t, r1, r2 = q.reshape(1, 3), qe[k + 1:k + 2], qe[k + 2:k + 3]
             c = perf()
-            u_ts = module(pose_t, r1, r2, u_prev)
+            u_pt2 = module(pose_t, r1, r2, u_prev)
             d = perf()
             if k >= WARMUP:
                 t_eager.append(b - a)
-                t_ts.append(d - c)
-            mismatch = max(mismatch, abs(float(u_ts[0, 0]) - vr), abs(float(u_ts[0, 1]) - vl))
+                t_pt2.append(d - c)
+            mismatch = max(mismatch, abs(float(u_pt2[0, 0]) - vr), abs(float(u_pt2[0, 1]) - vl))
             u = torch.tensor([vr, vl], dtype=dtype)
             u_prev = u.reshape(1, 2)
             q = plant.step(q, u)
-    return {"eager": _stats(t_eager, samples), "torchscript": _stats(t_ts, samples),
+    return {"eager": _stats(t_eager, samples), "pt2": _stats(t_pt2, samples),
             "max_abs_command_difference": mismatch}
 
 
@@ -122,7 +118,7 @@ def main(argv) -> int:
         if "run" not in args:
             _train(run_dir)
         raw = bench(run_dir, steps, tmp, samples == "true")
-    value = raw["torchscript"]["median_us"]
+    value = raw["pt2"]["median_us"]
     result = {
         "benchmark": "per-step control latency, one robot (median of interleaved steps)",
         "value": value,

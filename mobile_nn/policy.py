@@ -443,7 +443,8 @@ def _programs(policy: Policy, path: str | Path, dtype, predictor: bool, fmt: str
     ctrl, pred = _examples(graph, 2)
     path = Path(path)
     md = export_metadata(policy, graph, fmt)
-    jobs = [(path, graph, ctrl, list(INPUT_NAMES), ["u"])]
+    # each program holds only the weights it uses (torch.export keeps unused ones too)
+    jobs = [(path, ControllerGraph(graph.controller).eval(), ctrl, list(INPUT_NAMES), ["u"])]
     if pred is not None:
         ppath = path.with_name(path.stem + ".predictor" + suffix)
         md["predictor_file"] = ppath.name
