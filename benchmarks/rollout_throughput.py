@@ -4,16 +4,15 @@ unicycle), no gradients, R robots over N steps, in robot-steps per second.
     python benchmarks/rollout_throughput.py [--robots 16384] [--steps 100] [--repeats 5]
                                             [--threads 1] [--quick] [--out <json>]
 
-Sides, interleaved in one process (one warm-up each, then --repeats alternating runs):
-  eager  the plain loop: ``controller(controller.features(...))``, ``predictor.step``,
-         ``plant.step`` per step, float64 under torch.no_grad (the modules as they are)
-  fast   :func:`mobile_nn.control.fast_closed_loop`: float32, inference_mode, the
-         scripted feature-major loop on preallocated buffers, the scalings, reference
-         terms and layers folded into per-step weight matrices (~20 ops per step)
+Sides, interleaved in one process (one warm-up each, then --repeats alternating runs),
+both :func:`mobile_nn.control.rollout`, the closed loop that training, evaluation and
+populations run, under inference mode, with the predictor beside each robot:
+  float64  the models as trained by default (dtype=float64)
+  float32  the same models and loop in float32 (what a run with dtype=float32 trains)
 --threads sets torch's intra-op threads for both sides (recorded as "threads").
 Models: the default config's predictor and controller at their seed-0 initial weights (the
 throughput does not depend on the weight values); the lemniscate reference; start poses
-spread around q(0). value = fast robot-steps/s; target >= 20e6.
+spread around q(0). value = the faster side's robot-steps/s; target >= 20e6.
 """
 from __future__ import annotations
 
@@ -53,25 +52,13 @@ def build(robots: int, steps: int):
     return pred, ctrl, robot, ref, q0
 
 
-def eager(pred, ctrl, robot, ref, q0):
+def run(pred, ctrl, robot, ref, q0):
     import torch
 
-    n = ref.n_steps
-    qe = ref.q_ext
-    with torch.no_grad():
-        q = q0
-        u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
-        state = pred.initial_state(q0.shape[:-1])
-        qs, us, qms = [q], [], []
-        for k in range(n):
-            u = ctrl(ctrl.features(q, qe[k + 1], qe[k + 2], u_prev))
-            qm, state = pred.step(u, q, state)
-            q = robot.step(q, u)
-            qs.append(q)
-            us.append(u)
-            qms.append(qm)
-            u_prev = u
-        return torch.stack(qs, -2), torch.stack(us, -2), torch.stack(qms, -2)
+    from mobile_nn.control import rollout
+
+    with torch.inference_mode():
+        return rollout(ctrl, robot, ref.q_ext.to(q0.dtype), q0, ref.n_steps, predictor=pred)
 
 
 def main(argv=None) -> dict:
@@ -83,40 +70,42 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    import torch
+    import copy
 
-    from mobile_nn.control import fast_closed_loop
+    import torch
 
     if a.quick:
         a.robots, a.steps, a.repeats = 256, 10, 1
     torch.set_num_threads(a.threads)
     info = machine()
     pred, ctrl, robot, ref, q0 = build(a.robots, a.steps)
-    sides = {"eager": lambda: eager(pred, ctrl, robot, ref, q0),
-             "fast": lambda: fast_closed_loop(ctrl, pred, robot, ref, q0)}
-    out = {k: f() for k, f in sides.items()}  # warm-up (and the scripted loop's profiling runs)
-    out = {k: f() for k, f in sides.items()}
-    err = max(float((out["fast"][i].double() - out["eager"][i]).abs().max()) for i in range(3))
+    p32, c32 = copy.deepcopy(pred).float(), copy.deepcopy(ctrl).float()
+    sides = {"float64": lambda: run(pred, ctrl, robot, ref, q0),
+             "float32": lambda: run(p32, c32, robot, ref, q0.float())}
+    out = {k: f() for k, f in sides.items()}  # warm-up
+    err = max(float((getattr(out["float32"], f).double() - getattr(out["float64"], f)).abs().max())
+              for f in ("q", "u", "q_m"))
     raw = {k: [] for k in sides}
     for r in range(a.repeats):
-        for k in (("eager", "fast") if r % 2 == 0 else ("fast", "eager")):
+        for k in (("float64", "float32") if r % 2 == 0 else ("float32", "float64")):
             t = time.perf_counter()
             sides[k]()
             raw[k].append(time.perf_counter() - t)
     work = a.robots * a.steps
     thr = {k: work / median(v) for k, v in raw.items()}
-    res = {"value": thr["fast"], "unit": "robot-steps/s", "target": TARGET, "meets": bool(thr["fast"] >= TARGET),
-           "eager_robot_steps_per_s": thr["eager"], "speedup_vs_eager": thr["fast"] / thr["eager"],
+    best = max(thr, key=thr.get)
+    res = {"value": thr[best], "unit": "robot-steps/s", "target": TARGET, "meets": bool(thr[best] >= TARGET),
+           "best_side": best, "robot_steps_per_s": thr,
            "raw_s": raw, "median_s": {k: median(v) for k, v in raw.items()},
            "robots": a.robots, "steps": a.steps, "repeats": a.repeats, "threads": a.threads,
-           "max_abs_diff_fast_vs_eager": err, "quick": a.quick,
+           "max_abs_diff_float32_vs_float64": err, "quick": a.quick,
            "command": "python benchmarks/rollout_throughput.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": info}
     path = write_result("rollout_throughput", res, a.out)
     print(table([(k, f"{median(raw[k]) * 1e3:.1f}", f"{thr[k] / 1e6:.2f}") for k in sides],
                 ("side", "median ms", "M robot-steps/s")))
-    print(f"value {thr['fast'] / 1e6:.2f} M/s (target >= {TARGET / 1e6:.0f} M/s) meets={res['meets']}; "
-          f"max |fast - eager| = {err:.2e} -> {path}")
+    print(f"value {thr[best] / 1e6:.2f} M/s ({best}; target >= {TARGET / 1e6:.0f} M/s) meets={res['meets']}; "
+          f"max |float32 - float64| = {err:.2e} -> {path}")
     return res
 
 

@@ -33,12 +33,14 @@ JACOBIANS = ("predictor", "plant")
 class Rollout:
     """A closed-loop run: poses ``q`` (..., N+1, 3), applied ``u`` (..., N, 2), the
     previous control each step saw, ``u_prev`` (..., N, 2), and, when a predictor ran
-    beside the robot, its one-step predictions ``q_m`` (..., N, 3)."""
+    beside the robot, its one-step predictions ``q_m`` (..., N, 3) and its recurrent state
+    before each step, ``states`` (each (..., N, ...))."""
 
     q: torch.Tensor
     u: torch.Tensor
     u_prev: torch.Tensor
     q_m: torch.Tensor | None = None
+    states: tuple[torch.Tensor, ...] = ()
 
 
 def rollout(controller: Controller, plant, q_ref: torch.Tensor, q0: torch.Tensor, n_steps: int,
@@ -51,10 +53,11 @@ def rollout(controller: Controller, plant, q_ref: torch.Tensor, q0: torch.Tensor
     q = q0
     u_prev = q0.new_zeros(q0.shape[:-1] + (2,))  # the robot is at rest before k = 0
     state = None if predictor is None else predictor.initial_state(q0.shape[:-1])
-    qs, us, ups, qms = [q], [], [], []
+    qs, us, ups, qms, sts = [q], [], [], [], []
     for k in range(n_steps):
         u = controller(controller.features(q, q_ref[..., k + 1, :], q_ref[..., k + 2, :], u_prev))
         if predictor is not None:
+            sts.append(state)
             q_m, state = predictor.step(u, q, state)
             qms.append(q_m)
         ups.append(u_prev)
@@ -63,7 +66,8 @@ def rollout(controller: Controller, plant, q_ref: torch.Tensor, q0: torch.Tensor
         us.append(u)
         u_prev = u
     stack = lambda xs: torch.stack(xs, -2)  # noqa: E731
-    return Rollout(stack(qs), stack(us), stack(ups), stack(qms) if qms else None)
+    return Rollout(stack(qs), stack(us), stack(ups), stack(qms) if qms else None,
+                   tuple(stack(list(s)) for s in zip(*sts)))
 
 
 def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> torch.Tensor:
@@ -150,10 +154,9 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         return (plant.step(q, u), st) if p is None else p.step(u, q, st)
 
     def epoch_rollout(c, p, q_ref, q0):
-        ro = rollout(c, plant, q_ref, q0, n_steps)
-        states = None if p is None else tuple(p.record_states(ro.u, ro.q)[1][1:])
+        ro = rollout(c, plant, q_ref, q0, n_steps, predictor=p)
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
-        return ro.q, ro.u_prev, states, mse
+        return ro.q, ro.u_prev, ro.states, mse
 
     def chunk_loss(c, p, q_m, up, st, r_ext):
         """The H-step loss from the visited poses of one chunk, and the one-step predictions."""
@@ -185,7 +188,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             for idx in chunks:
                 # r_ext[..., j, :] = q_r(k + j) for the chunk's steps k, j = 0..H+1
                 r_ext = torch.stack([q_ref[..., idx + j, :] for j in range(horizon + 2)], -2)
-                st = None if states is None else tuple(s[..., idx, :] for s in states)
+                st = tuple(s[..., idx, :] for s in states)
                 opt.zero_grad(set_to_none=True)
                 loss, msq = run(chunk_loss, q[..., idx, :], u_prev[..., idx, :], st, r_ext)
                 loss.sum().backward()  # members share no weights: each gets its own gradient
@@ -233,7 +236,7 @@ def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep):
         return loss, u, q_next, st, sq, msq
 
     q = q0
-    st = run(lambda c, p, q: None if p is None else p.initial_state(q.shape[:-1]), q0)
+    st = run(lambda c, p, q: () if p is None else p.initial_state(q.shape[:-1]), q0)
     u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
     sq, msq = 0.0, 0.0
     for k in range(n):
@@ -242,7 +245,7 @@ def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep):
         loss.sum().backward()
         check_finite(loss, params, stage, ep)
         opt.step()
-        st = None if st is None else tuple(s.detach() for s in st)
+        st = tuple(s.detach() for s in st)
         q, u_prev = q.detach(), u.detach()
         sq, msq = sq + s1, msq + s2
     return sq / n, msq / n

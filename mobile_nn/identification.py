@@ -52,11 +52,12 @@ def _loss(predictor, u, q_in, state, q_t) -> torch.Tensor:
     return 0.5 * (scaled_error(predictor, q_t, q_hat) ** 2).sum(-1).mean()
 
 
-def _residuals(predictor, u, q_in, state, q_t) -> torch.Tensor:
-    """The residual vector whose 0.5 |r|^2 is :func:`_loss` (for Levenberg-Marquardt)."""
-    q_hat, _ = predictor.step(u, q_in, state)
-    e = scaled_error(predictor, q_t, q_hat)
-    return e * (1.0 / math.sqrt(e[..., 0].numel()))
+def _residual(predictor, u, q_in, *state_and_target) -> torch.Tensor:
+    """One pattern's residual, whose 0.5 |r|^2 averaged over patterns is :func:`_loss`
+    (for Levenberg-Marquardt)."""
+    *state, q_t = state_and_target
+    q_hat, _ = predictor.step(u, q_in, tuple(state))
+    return scaled_error(predictor, q_t, q_hat)
 
 
 def _record(predictor, u, q, parallel: bool):
@@ -157,7 +158,7 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
             state = tuple(state)
             if is_residual_optimizer(opt):
                 for _ in range(cfg.updates_per_epoch):
-                    opt.step(members, _residuals, data.u, q_in, state, q_t)
+                    opt.step(members, _residual, data.u, q_in, *state, q_t)
             else:
                 for idx in torch.arange(data.u.shape[-2]).tensor_split(cfg.updates_per_epoch):
                     args = (data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),

@@ -3,7 +3,7 @@
 torch.optim has no Levenberg-Marquardt, and its L-BFGS runs one line search for all the
 tensors it is given, so it would couple the members of a population. This optimiser is
 written once, on autograd: the Jacobian of the residuals comes from
-:func:`torch.func.jacfwd`, and each step is a damped Gauss-Newton solve. The update is a
+:func:`torch.func.jacrev`, and each step is a damped Gauss-Newton solve. The update is a
 pure function of one member's parameters; a population runs it under ``vmap``, so every
 member gets its own damping, its own accept/reject and its own solve, in one batched call.
 It is the classic trainer of small networks in system identification (MATLAB's
@@ -15,7 +15,7 @@ import math
 from typing import Callable
 
 import torch
-from torch.func import functional_call, jacfwd
+from torch.func import functional_call, jacrev, vmap
 
 from .members import Members, _Apply
 
@@ -66,11 +66,21 @@ class LevenbergMarquardt:
         """Nothing to clear: no gradients are accumulated in .grad."""
 
     @torch.no_grad()
-    def step(self, members: Members, residuals: Callable, *args, in_dims=0) -> torch.Tensor:
-        """One step for every member; ``residuals(model, *args)`` returns that model's
-        residual vector. Returns the loss 0.5 |r|^2 per member after the step."""
+    def step(self, members: Members, residual: Callable, *args) -> torch.Tensor:
+        """One step for every member.
+
+        Args:
+            members: the model(s) to update in place.
+            residual: ``residual(model, *sample)`` -> (k,), the residual of one sample;
+                the loss is the mean over samples of 0.5 |r|^2.
+            args: the samples' inputs, each (..., d) with the same leading sample shape
+                (a population's with the member dimension in front).
+
+        Each sample's Jacobian row block comes from reverse mode (:func:`torch.func.jacrev`)
+        vmapped over the samples: k backward rows per sample instead of one forward tangent
+        per parameter over all samples. Returns the loss per member after the step.
+        """
         names = [k for k, v in members.params.items() if v.requires_grad]
-        fixed = {k: v for k, v in {**members.params, **members.buffers}.items() if k not in names}
         if self.lam is None:
             shape = (members.n,) if members.stacked else ()
             self.lam = torch.full(shape, self.damping, dtype=members.params[names[0]].dtype)
@@ -78,15 +88,19 @@ class LevenbergMarquardt:
         wrapper = _Apply([members.module])
 
         def update(theta: dict, lam: torch.Tensor, *a):
-            consts = {k: v for k, v in theta.items() if k not in names}
+            a = tuple(x.reshape(-1, x.shape[-1]) for x in a)  # samples on one axis
+            consts = {"m.0." + k: v for k, v in theta.items() if k not in names}
 
-            def r(p: dict) -> torch.Tensor:
-                states = {"m.0." + k: v for k, v in {**p, **consts}.items()}
-                return functional_call(wrapper, states, (residuals, *a), strict=False).reshape(-1)
+            def r(p: dict, *sample) -> torch.Tensor:
+                states = {**{"m.0." + k: v for k, v in p.items()}, **consts}
+                return functional_call(wrapper, states, (residual, *sample), strict=False)
+
+            def loss(p: dict) -> torch.Tensor:
+                return 0.5 * (vmap(r, in_dims=(None, *[0] * len(a)))(p, *a) ** 2).sum(-1).mean()
 
             p0 = {k: theta[k] for k in names}
-            r0 = r(p0)
-            J = jacfwd(r)(p0)
+            J = vmap(jacrev(r), in_dims=(None, *[0] * len(a)))(p0, *a)  # each (N, k, *shape)
+            r0 = vmap(r, in_dims=(None, *[0] * len(a)))(p0, *a).reshape(-1)
             Jf = torch.cat([J[k].reshape(r0.shape[0], -1) for k in names], 1)
             A = Jf.mT @ Jf
             d = A.diagonal()
@@ -97,19 +111,17 @@ class LevenbergMarquardt:
                 n = p0[k].numel()
                 new[k] = p0[k] + lr * delta[o:o + n].reshape(p0[k].shape)
                 o += n
-            f0, f1 = 0.5 * (r0 * r0).sum(), 0.5 * (r(new) ** 2).sum()
+            f0, f1 = loss(p0), loss(new)
             ok = f1 < f0  # a NaN trial is never accepted
             out = {k: torch.where(ok, new[k], p0[k]) for k in names}
             lam = torch.where(ok, lam * self.decrease, lam * self.increase).clamp(lo, hi)
             return out, lam, torch.where(ok, f1, f0)
 
-        theta = {**{k: members.params[k].detach() for k in names}, **fixed}
+        theta = {k: v.detach() for k, v in {**members.params, **members.buffers}.items()}
         if members.stacked:
-            dims = (in_dims,) * len(args) if isinstance(in_dims, int) or in_dims is None else tuple(in_dims)
-            out, self.lam, loss = torch.vmap(update, in_dims=(0, 0, *dims))(theta, self.lam, *args)
+            out, self.lam, loss = vmap(update)(theta, self.lam, *args)
         else:
             out, self.lam, loss = update(theta, self.lam, *args)
         for k in names:
             members.params[k].copy_(out[k])
         return loss
-
