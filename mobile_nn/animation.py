@@ -11,6 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
+from .checkpoint import atomic_write_bytes  # noqa: E402
+
 __all__ = ["animate_episode"]
 
 
@@ -28,8 +30,6 @@ def _body_polygons(q, L):
 
 def animate_episode(ep, path: str | Path, fps: int = 20, max_frames: int = 300) -> None:
     """Write ``path`` (a GIF) animating episode ``ep`` (an evaluation Episode)."""
-    from .checkpoint import atomic_write_bytes
-
     q, qr, L = ep.q, ep.q_ref, ep.L
     step = max(1, int(np.ceil(len(q) / max_frames)))
     frames = list(range(0, len(q), step))

@@ -10,16 +10,16 @@ import os
 import shutil
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
-
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write_bytes, load_checkpoint
 from .comparison import Case, compare, summarise, write_comparison
@@ -381,8 +381,6 @@ def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False
     except Exception as e:  # unexpected: a single run shows the traceback; a sweep job is recorded
         if not multirun:
             raise
-        import traceback
-
         tb = traceback.format_exc()
         record_failure(out_dir, "error", f"{type(e).__name__}: {e}", since=before, traceback=tb)
         if full:
@@ -442,7 +440,6 @@ def load_run_models(run_dir: str | Path):
 def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "controller"):
     """The TrackingController that ``cfg.<key>`` describes (the root config is passed so
     that a controller config can interpolate e.g. ``${robot.L}``)."""
-    from .tracking import NeuralTracker
 
     ccfg = OmegaConf.select(cfg, key)
     kind = ccfg.get("kind", "neural")

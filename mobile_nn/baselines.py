@@ -11,6 +11,7 @@ the README (Baselines and comparison).
 """
 from __future__ import annotations
 
+import argparse
 import math
 import numbers
 import time
@@ -20,9 +21,12 @@ import numpy as np
 import torch
 
 from .errors import ConfigError
+from .evaluation import run_episode
+from .metrics import tracking_metrics
 from .robot import Unicycle, body_to_wheels, robot_frame_error
+from .scenarios import Scenario
 from .tracking import TrackingController
-from .trajectories import Reference
+from .trajectories import Lemniscate, Reference
 
 __all__ = ["Kanayama", "NMPC", "KANAYAMA_TARGETS", "NMPC_SOLVERS", "NMPC_HESSIANS"]
 
@@ -323,8 +327,6 @@ class NMPC(TrackingController):
 # ------------------------------------------------------------------- closed-loop runs
 def _lemniscate_setup(n_steps: int = 100):
     """The paper's robot, reference and start pose (one period = 100 samples)."""
-    from .trajectories import Lemniscate
-
     plant = Unicycle(L=0.306, Ts=0.1)
     traj = Lemniscate()
     ref = traj.reference(n_steps, plant.Ts)
@@ -335,10 +337,6 @@ def _lemniscate_setup(n_steps: int = 100):
 def _run(tracker: TrackingController, plant: Unicycle, ref: Reference, q0: torch.Tensor):
     """One nominal closed-loop run through :func:`mobile_nn.evaluation.run_episode` (no
     noise, saturation, disturbance or mismatch); returns (episode, tracking metrics)."""
-    from .evaluation import run_episode
-    from .metrics import tracking_metrics
-    from .scenarios import Scenario
-
     with torch.no_grad():
         ep = run_episode(tracker, plant, ref, q0, Scenario())
     m = tracking_metrics(torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q), torch.as_tensor(ep.u))
@@ -346,8 +344,6 @@ def _run(tracker: TrackingController, plant: Unicycle, ref: Reference, q0: torch
 
 
 def _main(argv=None) -> None:  # pragma: no cover - a report script
-    import argparse
-
     ap = argparse.ArgumentParser(description="Classical baselines on the paper's lemniscate "
                                              "from the paper's start pose (one line per run).")
     ap.add_argument("--steps", type=int, default=100, help="samples (100 = one period)")

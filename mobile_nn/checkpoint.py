@@ -5,6 +5,7 @@ import io
 import json
 import os
 import pickle
+import signal
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -169,6 +170,4 @@ class StageCheckpoint:
         if self.every > 0 and (epoch + 1) % self.every == 0:
             self.save(epoch, model, opt, res)
             if self.kill_after is not None and epoch >= self.kill_after:
-                import signal
-
                 os.kill(os.getpid(), signal.SIGKILL)

@@ -6,10 +6,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import matplotlib.pyplot as plt
 import numpy as np
 
 from .checkpoint import atomic_write_bytes, write_json
 from .evaluation import Episode, episode_metrics, evaluate
+from .plotting import save_figure
 from .robot import Unicycle
 from .scenarios import Scenario
 from .tracking import TrackingController
@@ -110,10 +112,6 @@ def write_comparison(out_dir: str | Path, rows: list[dict], runs: list[dict],
     write_json(out / "comparison.json", rows)
     write_json(out / "comparison_runs.json", runs)
     atomic_write_bytes(out / "comparison.md", (header + markdown_table(rows)).encode())
-    import matplotlib.pyplot as plt
-
-    from .plotting import save_figure
-
     scen = []
     for _, s in episodes:
         if s not in scen:

@@ -86,7 +86,7 @@ def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> 
 
 def _first_robot(x: torch.Tensor, core: int) -> torch.Tensor:
     """The first robot of a batch of robots (x has ``core`` trailing dims per robot)."""
-    return x if x.dim() == core else x.reshape((-1,) + x.shape[-core:])[0]
+    return x if x.dim() == core else x.reshape((-1,) + tuple(x.shape[x.dim() - core:]))[0]
 
 
 def train_controller(controller: Members, predictor: Members | None, plant: Unicycle, q_ref: torch.Tensor,

@@ -5,10 +5,13 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from . import plotting as P
+from .animation import animate_episode
 from .checkpoint import save_npz, write_json
 from .metrics import tracking_metrics
 from .robot import Unicycle
@@ -102,10 +105,6 @@ def write_episode(out_dir: str | Path, ep: Episode, metrics: dict, logger: Logge
     save_npz(out / "rollout.npz", t=ep.t, q=ep.q, q_ref=ep.q_ref, u=ep.u, u_cmd=ep.u_cmd,
              q_measured=ep.q_measured, Ts=ep.Ts, L=ep.L)
     if figures:
-        import matplotlib.pyplot as plt
-
-        from . import plotting as P
-
         figs = {"fig09_tracking": P.tracking_figure(ep.q_ref, ep.q, ep.Ts),
                 "fig10_controls": P.controls_figure(ep.u, ep.Ts, ep.L),
                 "fig11_errors": P.errors_figure(ep.q_ref, ep.q, ep.Ts)}
@@ -117,8 +116,6 @@ def write_episode(out_dir: str | Path, ep: Episode, metrics: dict, logger: Logge
                 logger.figure(f"figures/{name}", fig)
             plt.close(fig)
     if animate:
-        from .animation import animate_episode
-
         animate_episode(ep, out / "rollout.gif")
     if logger is not None:
         for k, v in metrics.items():

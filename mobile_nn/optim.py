@@ -102,8 +102,10 @@ def check_finite(loss, params, stage, ep):
     """Raise Diverged unless the loss and every gradient are finite."""
     # one reduction and one host sync for the loss and every gradient
     grads = [p.grad.reshape(-1) for p in params if p.grad is not None]
-    if bool(torch.isfinite(torch.cat([loss.detach().reshape(1)] + grads)).all()):
+    if bool(torch.isfinite(torch.cat([loss.detach().reshape(-1)] + grads)).all()):
         return
-    if not torch.isfinite(loss):
-        raise Diverged(stage, ep, f"non-finite loss {loss.item()}")
+    bad = ~torch.isfinite(loss.detach().reshape(-1))
+    if bool(bad.any()):
+        who = f" (member {int(bad.nonzero()[0])})" if loss.numel() > 1 else ""
+        raise Diverged(stage, ep, f"non-finite loss {float(loss.detach().reshape(-1)[bad][0])}{who}")
     raise Diverged(stage, ep, "non-finite gradient")

@@ -24,7 +24,7 @@ import torch
 from . import plotting
 from .checkpoint import StageCheckpoint, atomic_write_bytes, checkpoint_payload, save_checkpoint, save_npz, write_json
 from .config import RunConfig
-from .control import rollout, train_controller
+from .control import Rollout, rollout, train_controller
 from .errors import Diverged
 from .identification import StageResult, pose_sq_error, predictor_mse, train_predictor
 from .members import Members, call
@@ -287,12 +287,15 @@ def evaluate_controllers(ctrls: Members, preds: Members, robot: Unicycle, ms: li
     diverged when a rollout is not finite. Returns the rollouts."""
     stacked = ctrls.stacked
     ref = ms[0].ref
+    def run(c, p, q_ref, q0):
+        ro = rollout(c, robot, q_ref, q0, ref.n_steps, predictor=p)
+        return ro.q, ro.u, ro.u_prev, ro.q_m
+
     with torch.no_grad():
-        ro = call(lambda c, p, q_ref, q0: rollout(c, robot, q_ref, q0, ref.n_steps, predictor=p), [ctrls, preds],
-                  _stack([m.ref.q_ext for m in ms], stacked), _stack([m.q0 for m in ms], stacked))
+        out = call(run, [ctrls, preds], _stack([m.ref.q_ext for m in ms], stacked), _stack([m.q0 for m in ms], stacked))
     ros = []
     for i, m in enumerate(ms):
-        r = type(ro)(*(x[i] if stacked else x for x in (ro.q, ro.u, ro.u_prev, ro.q_m)))
+        r = Rollout(*(x[i] if stacked else x for x in out))
         ros.append(r)
         row = per_seed[i]
         row.update({"controller.train_mse": float(pose_sq_error(m.ref.q[1:], r.q_m).mean()),

@@ -1,6 +1,7 @@
 """Figures matching the paper's figures 5-11 (matplotlib, Agg backend)."""
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import matplotlib
@@ -16,8 +17,6 @@ __all__ = ["excitation_figure", "predictor_figure", "mse_figure", "tracking_figu
 
 
 def save_figure(fig, path: Path) -> None:
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     atomic_write_bytes(path, buf.getvalue())

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import yaml
 from torch import nn
 
 from .checkpoint import atomic_write_bytes, load_checkpoint
@@ -81,8 +82,6 @@ def _read_config(run_dir: Path) -> dict:
         path = run_dir / ".hydra" / "config.yaml"
     if not path.is_file():
         raise CheckpointError(f"{run_dir} has no config.yaml (is it a run directory of scripts/train.py?)")
-    import yaml
-
     try:
         cfg = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as e:

@@ -12,6 +12,7 @@ import time
 
 import torch
 
+from .control import model_loss
 from .trajectories import Reference
 
 __all__ = ["TrackingController", "NeuralTracker"]
@@ -107,8 +108,6 @@ class NeuralTracker(TrackingController):
         if not self.adapt:
             return
         t = time.perf_counter()
-        from .control import model_loss
-
         qe = ref.q_ext
         q_k, u_prev = self._z
         u_g = self.controller(self.controller.features(q_k, qe[k + 1], qe[k + 2], u_prev))

@@ -8,7 +8,7 @@ config (or a user) can ask for it by that name.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable, ClassVar, Sequence
 
 import numpy as np
@@ -92,8 +92,6 @@ class Trajectory:
     name: ClassVar[str] = "base"
 
     def __post_init__(self):
-        from dataclasses import fields
-
         # types first, for every subclass: a number where the default is a number, a list
         # where it is a list (so the checks below raise ValueError naming the key, never
         # a TypeError from arithmetic on a string)
