@@ -10,7 +10,7 @@ through the frozen predictor (the :class:`~mobile_nn.tracking.NeuralTracker` rul
 ``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)``, plus the predictor's step, for use without
 this package (``scripts/export.py`` is the command line): as ``torch.export`` programs
 (:func:`export_pt2`, the default), as ONNX through the dynamo-based exporter
-(:func:`export_onnx`), or as legacy TorchScript (:func:`export_torchscript`).
+(:func:`export_onnx`).
 """
 from __future__ import annotations
 
@@ -40,11 +40,11 @@ from .trajectories import TRAJECTORIES, Reference, Trajectory
 from . import trajectories as _trajectories
 
 __all__ = ["Policy", "load_policy", "load_models", "build_trajectory", "ControllerGraph",
-           "export", "export_pt2", "export_onnx", "export_torchscript", "EXPORT_FORMATS", "INPUT_NAMES",
+           "export", "export_pt2", "export_onnx", "EXPORT_FORMATS", "INPUT_NAMES",
            "PREDICTOR_INPUT_NAMES"]
 
-#: ``pt2`` (torch.export, the default), ``onnx`` (dynamo exporter), ``torchscript`` (legacy)
-EXPORT_FORMATS = ("pt2", "onnx", "torchscript")
+#: ``pt2`` (torch.export, the default), ``onnx`` (dynamo exporter)
+EXPORT_FORMATS = ("pt2", "onnx")
 #: inputs of the exported controller graph, in order
 INPUT_NAMES = ("pose", "q_ref1", "q_ref2", "u_prev")
 #: inputs and outputs of the exported predictor step
@@ -547,37 +547,6 @@ def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = Non
     return [out for out, _ in blobs]
 
 
-def export_torchscript(policy: Policy, path: str | Path, dtype: torch.dtype | None = None,
-                       predictor: bool = True) -> list[Path]:
-    """Legacy format (torch.jit is deprecated; prefer :func:`export_pt2`): one TorchScript
-    file with ``forward`` = the fused controller and, if the run has a predictor,
-    ``predict`` = its step; metadata as the extra file ``mobile_nn.json``
-    (``torch.jit.load(path, _extra_files={"mobile_nn.json": ""})``). Batched inputs (B, n)."""
-    graph = _export_copy(policy, dtype, predictor)
-    ctrl, pred = _examples(graph, 2)
-    inputs = {"forward": ctrl}
-    if pred is not None:
-        inputs["predict"] = pred
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # TracerWarning and torch.jit's DeprecationWarning
-        traced = torch.jit.trace_module(graph, inputs, check_trace=True)
-
-    def run(method, args):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            return _numpy(getattr(traced, method)(*args))
-
-    _check_graph(run, graph, "TorchScript")
-    md = export_metadata(policy, graph, "torchscript")
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.jit.save(traced, buf, _extra_files={"mobile_nn.json": json.dumps(md, indent=1)})
-    path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
-    return [path]
-
-
 def _onnx_translations() -> dict:
     """ONNX translations overriding the exporter's: torchlib's ``aten::scalar_tensor``
     (which the exporter wraps Python scalars in) makes a float32 constant and casts it, so
@@ -649,12 +618,12 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
     return [out for out, _ in blobs]
 
 
-_EXPORTERS = {"pt2": export_pt2, "onnx": export_onnx, "torchscript": export_torchscript}
+_EXPORTERS = {"pt2": export_pt2, "onnx": export_onnx}
 
 
 def export(policy: Policy, path: str | Path, fmt: str = "pt2", dtype: str | None = None,
            predictor: bool = True) -> list[Path]:
-    """Export in ``fmt`` (one of :data:`EXPORT_FORMATS`; ``torchscript`` is legacy);
+    """Export in ``fmt`` (one of :data:`EXPORT_FORMATS`);
     returns the files written."""
     if fmt not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")

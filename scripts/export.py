@@ -1,6 +1,6 @@
 """Export a trained run's controller (and predictor) for use without this package.
 
-    python scripts/export.py run=<run dir> [format=pt2|onnx|torchscript] [out=<file>]
+    python scripts/export.py run=<run dir> [format=pt2|onnx] [out=<file>]
                              [dtype=float64|float32] [predictor=true|false]
 
 pt2 (default): torch.export programs saved with torch.export.save; ``out`` holds the
@@ -8,7 +8,6 @@ controller ``(pose, q_ref1, q_ref2, u_prev) -> (B, 2)`` wheel speeds and
 ``<stem>.predictor.pt2`` the predictor step ``(u, q_in, hco, h) -> (q_next, hco, h)``, each
 with the metadata as the extra file mobile_nn.json (``torch.export.load(out).module()``).
 onnx (dynamo exporter, opset 18): the same two programs as ``out`` and ``<stem>.predictor.onnx``.
-torchscript (legacy): one file with both as methods ``forward`` and ``predict``.
 Default out: <run>/policy.pt2, <run>/controller.onnx or <run>/policy_ts.pt.
 Exit codes: 0 ok, 2 bad arguments, 3 a missing or unusable run/checkpoint.
 """
@@ -19,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 KEYS = ("run", "format", "out", "dtype", "predictor")
 #: format -> default file name in the run directory (in mobile_nn.policy.EXPORT_FORMATS order)
-DEFAULT_OUT = {"pt2": "policy.pt2", "onnx": "controller.onnx", "torchscript": "policy_ts.pt"}
+DEFAULT_OUT = {"pt2": "policy.pt2", "onnx": "controller.onnx"}
 BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 
 

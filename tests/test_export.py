@@ -217,27 +217,8 @@ def test_onnx_angle_wrap_agrees_far_from_zero(run_dir, tmp_path):
     assert np.abs(got - want).max() <= 1e-12
 
 
-# ---------------------------------------------------------------- legacy TorchScript
-def test_torchscript_legacy(run_dir, recorded, tmp_path):
-    out = tmp_path / "policy_ts.pt"
-    proc = export_cli(f"run={run_dir}", "format=torchscript", f"out={out}")
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == [str(out)]
-    extra = {"mobile_nn.json": ""}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated in torch 2.13
-        m = torch.jit.load(str(out), _extra_files=extra)
-        md = json.loads(extra["mobile_nn.json"])
-        assert md["format"] == "torchscript" and md["predictor"]["hidden"] == recorded["policy"].predictor.hidden
-        x = recorded["inputs"]
-        with torch.no_grad():
-            assert float((m(*(x[n] for n in INPUT_NAMES)) - recorded["u"]).abs().max()) <= TOL
-            _check_predictor_step(m.predict, recorded, md["predictor"]["hidden"])
-
-
-# ---------------------------------------------------------------- errors and the command line
 @pytest.mark.parametrize("kwargs, msg", [
-    ({"fmt": "tflite"}, "format must be one of pt2, onnx, torchscript, got 'tflite'"),
+    ({"fmt": "tflite"}, "format must be one of pt2, onnx, got 'tflite'"),
     ({"dtype": "int8"}, "dtype must be float64 or float32, got 'int8'"),
 ])
 def test_export_bad_arguments(run_dir, tmp_path, kwargs, msg):
@@ -250,7 +231,7 @@ def test_export_bad_arguments(run_dir, tmp_path, kwargs, msg):
 @pytest.mark.parametrize("args, code, msg", [
     ((), 2, "run=<run dir> is required"),
     (("run",), 2, "key=value"),
-    (("run=X", "format=tflite"), 2, "format='tflite': choose one of pt2, onnx, torchscript"),
+    (("run=X", "format=tflite"), 2, "format='tflite': choose one of pt2, onnx"),
     (("run=X", "colour=red"), 2, "unknown argument 'colour'"),
     (("run=X", "dtype=int8"), 2, "dtype='int8'"),
     (("run=X", "predictor=maybe"), 2, "predictor='maybe'"),
@@ -278,7 +259,7 @@ def test_missing_or_broken_run(tmp_path, run_dir):
 
 def test_help():
     proc = export_cli("--help")
-    assert proc.returncode == 0 and "format=pt2|onnx|torchscript" in proc.stdout
+    assert proc.returncode == 0 and "format=pt2|onnx" in proc.stdout
 
 
 def test_default_format_and_output_path(run_dir, tmp_path):

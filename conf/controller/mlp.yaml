@@ -8,7 +8,7 @@ model:
   inputs: error            # error: body-frame errors (invariant) | paper: absolute poses
   activation: bipolar
   init_scale: 0.5
-epochs: 500                # one epoch = one pass over the reference from q(0)
+epochs: 250                # one epoch = one rollout along the reference, then updates_per_epoch updates
 lr: 0.015
 optimizer:
   _target_: torch.optim.Adam
@@ -17,7 +17,7 @@ mode: batched              # batched | per_pattern (one SGD step per control ste
 schedule: cosine
 lr_final: 0.02
 keep_best: true            # keep the epoch with the lowest closed-loop tracking MSE
-updates_per_epoch: 10
+updates_per_epoch: 20
 frame: exact               # exact | literal (eq. 42/48 as printed)
 jacobian: predictor        # predictor (the paper) | plant (ablation: true kinematics); or jacobian=plant
 horizon: 1                 # H-step predictive loss through the frozen model (1 = the paper's greedy loss)
