@@ -5,8 +5,9 @@ gives q_m(k+1) = P(u(k), q(k)); the error q_r(k+1) - q_m(k+1) in the robot frame
 is the loss of eq. 32, and autograd through the predictor supplies the Jacobian
 d q_m / d u of eq. 38-41. The control is then applied to the real robot.
 
-:func:`rollout` is the one closed loop: training, evaluation, populations, the policy's
-batched step and the benchmarks all run it.
+:func:`closed_loop` is the one closed loop: training rollouts (:func:`rollout`),
+evaluation, populations and the benchmarks all run it, and :class:`NeuralPolicy` is the one
+way the neural controller is driven in it (the step API included).
 """
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ from .models.base import Controller, Predictor
 from .optim import StageConfig, check_finite, lr_at, make_optimizer
 from .robot import Unicycle, robot_frame_error
 
-__all__ = ["Rollout", "rollout", "train_controller", "model_loss", "FRAMES", "JACOBIANS"]
+__all__ = ["Rollout", "rollout", "Loop", "closed_loop", "NeuralPolicy", "train_controller", "model_loss", "FRAMES",
+           "JACOBIANS"]
 
 FRAMES = ("exact", "literal")
 JACOBIANS = ("predictor", "plant")
@@ -43,31 +45,108 @@ class Rollout:
     states: tuple[torch.Tensor, ...] = ()
 
 
+class NeuralPolicy:
+    """The paper's controller as a closed-loop policy (eq. 27-31): at step k its inputs
+    come from the measured pose q(k), the references q_r(k+1), q_r(k+2) and its own
+    previous command; with a ``predictor``, the frozen model runs beside the robot from
+    the measured poses (series-parallel), as in training. Rollouts, evaluation and the
+    step API all drive the controller through this one class.
+
+    Args:
+        controller: the controller (any :class:`~mobile_nn.models.base.Controller`).
+        q_ref: reference poses q_r(0), q_r(1), ... (..., >= N + 2, 3).
+        q0: the start pose(s) (..., 3): the robot is at rest before k = 0.
+        predictor: run beside the robot (its predictions and states are kept per step
+            when ``record``).
+        record: keep every step's previous command, predictions and states.
+    """
+
+    def __init__(self, controller: Controller, q_ref: torch.Tensor, q0: torch.Tensor,
+                 predictor: Predictor | None = None, record: bool = False):
+        self.controller, self.q_ref, self.predictor, self.record = controller, q_ref, predictor, record
+        self.u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
+        self.state = () if predictor is None else predictor.initial_state(q0.shape[:-1])
+        self.last: tuple = ()  # (q(k), u(k-1), predictor state) of the latest step
+        self.u_prevs, self.q_ms, self.states = [], [], []
+
+    def command(self, k: int, q: torch.Tensor, u_prev: torch.Tensor) -> torch.Tensor:
+        """u(k) from the measured pose and the previous command (no state changes)."""
+        c = self.controller
+        return c(c.features(q, self.q_ref[..., k + 1, :], self.q_ref[..., k + 2, :], u_prev))
+
+    def __call__(self, k: int, q: torch.Tensor) -> torch.Tensor:
+        u = self.command(k, q, self.u_prev)
+        self.last = (q, self.u_prev, self.state)
+        if self.record:
+            self.u_prevs.append(self.u_prev)
+            self.states.append(self.state)
+        if self.predictor is not None:
+            q_m, self.state = self.predictor.step(u, q, self.state)
+            if self.record:
+                self.q_ms.append(q_m)
+        self.u_prev = u
+        return u
+
+
+@dataclass
+class Loop:
+    """What :func:`closed_loop` recorded: true poses ``q`` (..., N+1, 3), the measured ones,
+    the wheel speeds the plant integrated ``u`` and the commands ``u_cmd`` (..., N, 2)."""
+
+    q: torch.Tensor
+    q_measured: torch.Tensor
+    u: torch.Tensor
+    u_cmd: torch.Tensor
+
+
+def closed_loop(policy: Callable[[int, torch.Tensor], torch.Tensor], plant, q0: torch.Tensor, n_steps: int,
+                apply: Callable | None = None, measure: Callable | None = None, observe: Callable | None = None,
+                progress: str | None = None) -> Loop:
+    """The one closed loop: at each step k the policy commands from the measured pose, the
+    actuation turns the command into the wheel speeds the plant integrates, the plant
+    moves, and the policy may learn from what it then measures.
+
+    Args:
+        policy: ``policy(k, q_measured) -> command`` (..., 2).
+        plant: has ``step(q, u)``.
+        q0: true start pose(s) (..., 3); a batch of robots is a leading shape.
+        apply: ``apply(k, command) -> u`` (saturation, disturbances, dynamics); None: u = command.
+        measure: ``measure(q) -> q_measured`` (sensor noise); None: exact poses.
+        observe: ``observe(k, q_measured, command, q_measured_next)`` after each step.
+        progress: a tqdm description, or None for no bar.
+    Autograd records the loop or not, as the caller's context says.
+    """
+    q = q0
+    q_meas = q if measure is None else measure(q)
+    qs, qms, us, ucs = [q], [q_meas], [], []
+    for k in tqdm(range(n_steps), desc=progress, disable=progress is None, leave=False):
+        u_cmd = policy(k, q_meas)
+        u = u_cmd if apply is None else apply(k, u_cmd)
+        q = plant.step(q, u)
+        q_next = q if measure is None else measure(q)
+        if observe is not None:
+            observe(k, q_meas, u_cmd, q_next)
+        q_meas = q_next
+        qs.append(q)
+        qms.append(q_meas)
+        us.append(u)
+        ucs.append(u_cmd)
+    q_all = torch.stack(qs, -2)
+    u_all = torch.stack(us, -2)
+    return Loop(q_all, q_all if measure is None else torch.stack(qms, -2), u_all,
+                u_all if apply is None else torch.stack(ucs, -2))
+
+
 def rollout(controller: Controller, plant, q_ref: torch.Tensor, q0: torch.Tensor, n_steps: int,
             predictor: Predictor | None = None) -> Rollout:
-    """Drive ``plant`` from ``q0`` (..., 3) for ``n_steps`` along the reference poses
-    ``q_ref`` (..., >= n_steps + 2, 3), q_r(0), q_r(1), ... (a batch of robots is a leading
-    shape; a batched reference gives each robot its own). Autograd records it or not as the
-    caller's context says. With ``predictor``, the frozen model also runs beside the robot
-    from the measured poses (series-parallel), as the paper's controller sees it."""
-    q = q0
-    u_prev = q0.new_zeros(q0.shape[:-1] + (2,))  # the robot is at rest before k = 0
-    state = None if predictor is None else predictor.initial_state(q0.shape[:-1])
-    qs, us, ups, qms, sts = [q], [], [], [], []
-    for k in range(n_steps):
-        u = controller(controller.features(q, q_ref[..., k + 1, :], q_ref[..., k + 2, :], u_prev))
-        if predictor is not None:
-            sts.append(state)
-            q_m, state = predictor.step(u, q, state)
-            qms.append(q_m)
-        ups.append(u_prev)
-        q = plant.step(q, u)
-        qs.append(q)
-        us.append(u)
-        u_prev = u
+    """:func:`closed_loop` of the :class:`NeuralPolicy` on ``plant`` from ``q0`` (..., 3)
+    for ``n_steps`` along ``q_ref`` (..., >= n_steps + 2, 3) (a batched reference gives
+    each robot its own), with ``predictor`` beside the robot if given."""
+    pol = NeuralPolicy(controller, q_ref, q0, predictor, record=True)
+    loop = closed_loop(pol, plant, q0, n_steps)
     stack = lambda xs: torch.stack(xs, -2)  # noqa: E731
-    return Rollout(stack(qs), stack(us), stack(ups), stack(qms) if qms else None,
-                   tuple(stack(list(s)) for s in zip(*sts)))
+    return Rollout(loop.q, loop.u, stack(pol.u_prevs), stack(pol.q_ms) if pol.q_ms else None,
+                   tuple(stack(list(s)) for s in zip(*pol.states)))
 
 
 def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> torch.Tensor:

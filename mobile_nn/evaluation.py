@@ -8,11 +8,11 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from . import plotting as P
 from .animation import animate_episode
 from .checkpoint import save_npz, write_json
+from .control import closed_loop
 from .metrics import tracking_metrics
 from .robot import Unicycle
 from .scenarios import Scenario
@@ -48,27 +48,20 @@ def run_episode(tracker: TrackingController, plant: Unicycle, ref: Reference, q0
     ``ref`` with ``tracker``; the controller only ever sees measured poses."""
     act = scenario.actuation(plant, q0.shape[:-1], q0.dtype)
     true = act.plant
-    n = ref.n_steps
-    q = q0
-    q_meas = act.measure(q)
-    tracker.reset(q_meas, ref)
-    qs, qms, us, ucs = [q], [q_meas], [], []
-    for k in tqdm(range(n), desc=f"evaluate/{tracker.name}", disable=not progress, leave=False):
+    tracker.reset(act.measure(q0), ref)
+
+    def policy(k, q_meas):
         u_cmd = tracker.timed_act(k, q_meas, ref)
         if not torch.isfinite(u_cmd).all():
             raise FloatingPointError(f"controller {tracker.name!r} returned a non-finite command at step {k}")
-        u = act.apply(k, u_cmd)
-        q = true.step(q, u)
-        q_next_meas = act.measure(q)
-        tracker.observe(k, q_meas, u_cmd, q_next_meas, ref)
-        q_meas = q_next_meas
-        qs.append(q)
-        qms.append(q_meas)
-        us.append(u)
-        ucs.append(u_cmd)
-    st = lambda xs: torch.stack(xs, -2).detach().numpy()
-    return Episode(t=ref.t.numpy(), q=st(qs), q_ref=ref.q.numpy(), q_measured=st(qms), u=st(us),
-                   u_cmd=st(ucs), Ts=true.Ts, L=true.L, period_steps=ref.period_steps,
+        return u_cmd
+
+    loop = closed_loop(policy, true, q0, ref.n_steps, apply=act.apply, measure=act.measure,
+                       observe=lambda k, q, u, q_next: tracker.observe(k, q, u, q_next, ref),
+                       progress=f"evaluate/{tracker.name}" if progress else None)
+    st = lambda x: x.detach().numpy()  # noqa: E731
+    return Episode(t=ref.t.numpy(), q=st(loop.q), q_ref=ref.q.numpy(), q_measured=st(loop.q_measured),
+                   u=st(loop.u), u_cmd=st(loop.u_cmd), Ts=true.Ts, L=true.L, period_steps=ref.period_steps,
                    compute_time_s=tracker.compute_time_s, failures=int(tracker.failures),
                    controller=tracker.name)
 

@@ -12,7 +12,7 @@ import time
 
 import torch
 
-from .control import model_loss
+from .control import NeuralPolicy, model_loss
 from .trajectories import Reference
 
 __all__ = ["TrackingController", "NeuralTracker"]
@@ -89,30 +89,35 @@ class NeuralTracker(TrackingController):
         super().reset(q0, ref)
         # every run starts from the trained weights, whatever an earlier run adapted
         self.controller.load_state_dict(self._initial)
-        self.u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
-        self.state = None if self.predictor is None else self.predictor.initial_state(q0.shape[:-1])
+        # the predictor runs beside the robot only when it is needed, for adaptation
+        self.policy = NeuralPolicy(self.controller, ref.q_ext, q0, self.predictor if self.adapt else None)
         if self.adapt:
             params = list(self.controller.parameters())
             self.opt = (torch.optim.Adam(params, lr=self.adapt_lr) if self.adapt_optimizer == "adam"
                         else torch.optim.SGD(params, lr=self.adapt_lr))
 
+    @property
+    def u_prev(self) -> torch.Tensor:
+        """The latest command (the previous one, for the next step)."""
+        return self.policy.u_prev
+
+    @property
+    def state(self):
+        """The predictor's context state beside the robot (None unless adapting)."""
+        return self.policy.state if self.adapt else None
+
     def act(self, k, q, ref):
-        qe = ref.q_ext
         with torch.no_grad():
-            u = self.controller(self.controller.features(q, qe[k + 1], qe[k + 2], self.u_prev))
-        self._z = (q, self.u_prev)
-        self.u_prev = u
-        return u
+            return self.policy(k, q)
 
     def observe(self, k, q, u, q_next, ref):
         if not self.adapt:
             return
         t = time.perf_counter()
         qe = ref.q_ext
-        q_k, u_prev = self._z
-        u_g = self.controller(self.controller.features(q_k, qe[k + 1], qe[k + 2], u_prev))
-        q_m, state = self.predictor.step(u_g, q_k, self.state)
-        self.state = tuple(s.detach() for s in state)
+        q_k, u_prev, state = self.policy.last
+        # the step again, with autograd, through the frozen predictor from the state it saw
+        q_m, _ = self.predictor.step(self.policy.command(k, q_k, u_prev), q_k, state)
         if self.adapt_error == "model":
             loss = model_loss(qe[k + 1], q_m, self.frame).sum()
         else:
