@@ -440,7 +440,6 @@ def load_run_models(run_dir: str | Path):
 def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "controller"):
     """The TrackingController that ``cfg.<key>`` describes (the root config is passed so
     that a controller config can interpolate e.g. ``${robot.L}``)."""
-
     ccfg = OmegaConf.select(cfg, key)
     kind = ccfg.get("kind", "neural")
     if kind == "neural":
