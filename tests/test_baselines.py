@@ -2,7 +2,7 @@
 
 Numbers measured on the paper's setting (L = 0.306 m, Ts = 0.1 s, lemniscate, start pose
 q(0) = [0.75, -0.1, pi/2], one period = 100 samples), tracking MSE of
-mobile_nn.metrics.tracking_metrics (reproduce with ``python -m mobile_nn.baselines``):
+mobile_nn.metrics.tracking_metrics (reproduce with ``python benchmarks/baselines_report.py``):
 
     feedforward only (all gains 0)   2.358e-1
     Kanayama, default gains          1.345e-4
