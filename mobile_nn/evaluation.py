@@ -104,9 +104,9 @@ def write_episode(out_dir: str | Path, ep: Episode, metrics: dict, logger: Logge
         if "tracking.per_period_position_rmse" in metrics and len(metrics["tracking.per_period_position_rmse"]) > 1:
             figs["per_period_error"] = P.per_period_figure(metrics["tracking.per_period_position_rmse"])
         for name, fig in figs.items():
-            P.save_figure(fig, out / "figures" / f"{name}.png")
+            png = P.save_figure(fig, out / "figures" / f"{name}.png")
             if logger is not None:
-                logger.figure(f"figures/{name}", fig)
+                logger.png(f"figures/{name}", png)
             plt.close(fig)
     if animate:
         animate_episode(ep, out / "rollout.gif")

@@ -359,6 +359,5 @@ def figures(out, logger, robot, data, predictor, sp_history, par_history, ctrl_h
         "fig11_errors": plotting.errors_figure(ref.q.numpy(), ro.q.numpy(), Ts),
     }
     for name, fig in figs.items():
-        plotting.save_figure(fig, out / "figures" / f"{name}.png")
-        logger.figure(f"figures/{name}", fig)
+        logger.png(f"figures/{name}", plotting.save_figure(fig, out / "figures" / f"{name}.png"))
         plt.close(fig)

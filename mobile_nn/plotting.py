@@ -16,10 +16,12 @@ __all__ = ["excitation_figure", "predictor_figure", "mse_figure", "tracking_figu
            "controls_figure", "errors_figure", "save_figure"]
 
 
-def save_figure(fig, path: Path) -> None:
+def save_figure(fig, path: Path) -> bytes:
+    """Write ``fig`` as a PNG (atomically) and return the PNG's bytes."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
 
 
 def _body(u, L):

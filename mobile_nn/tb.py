@@ -1,10 +1,11 @@
 """TensorBoard helpers: prefixed scalars, figures, and hparams in the run's own log dir."""
 from __future__ import annotations
 
+import io
 import math
-import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+import matplotlib.pyplot as plt
 
 __all__ = ["Logger", "flat_hparams"]
 
@@ -25,59 +26,29 @@ def flat_hparams(cfg: dict, prefix: str = "") -> dict:
     return out
 
 
-def _open_writer(log_dir: str):
-    # imported here: tensorboard's protobufs are not needed without a log dir
-    from torch.utils.tensorboard import SummaryWriter
-
-    return SummaryWriter(log_dir)
-
-
 class Logger:
-    """Thin wrapper over SummaryWriter writing into ``log_dir`` (None disables it).
-
-    The writer (tensorboard's import, ~0.2 s) is made on a background thread, so a run's
-    first stage starts without waiting for it; scalars logged before it is ready are kept,
-    with their wall times, and written in order once it is. Only the calling thread writes.
-    """
+    """Thin wrapper over SummaryWriter writing into ``log_dir`` (None disables it)."""
 
     def __init__(self, log_dir: str | Path | None):
-        self.writer = None
-        self._pending: list[tuple[str, float, int, float]] = []
-        self._opening = None  # the Future of the writer, until it is taken
-        if log_dir is not None:
-            pool = ThreadPoolExecutor(1, thread_name_prefix="tensorboard-writer")
-            self._opening = pool.submit(_open_writer, str(log_dir))
-            pool.shutdown(wait=False)
+        # imported here: tensorboard's protobufs are not needed without a log dir
+        from torch.utils.tensorboard import SummaryWriter
 
-    def _ready(self, wait: bool) -> bool:
-        """Whether the writer can be used now (``wait``: block until it can; a failure to
-        open it is raised here); flushes what was logged before it was."""
-        if self._opening is not None:
-            if not wait and not self._opening.done():
-                return False
-            self.writer, self._opening = self._opening.result(), None
-            for tag, value, step, wall in self._pending:
-                self.writer.add_scalar(tag, value, step, walltime=wall)
-            self._pending = []
-        return self.writer is not None
+        self.writer = None if log_dir is None else SummaryWriter(str(log_dir))
 
     def scalar(self, tag: str, value: float, step: int) -> None:
-        if not (isinstance(value, (int, float)) and math.isfinite(value)):
-            return
-        if self._opening is not None and not self._ready(wait=False):
-            self._pending.append((tag, float(value), int(step), time.time()))
-        elif self.writer is not None:
+        if self.writer is not None and isinstance(value, (int, float)) and math.isfinite(value):
             self.writer.add_scalar(tag, value, step)
 
-    def figure(self, tag: str, fig) -> None:
-        if self._ready(wait=True):
-            self.writer.add_figure(tag, fig, close=False)
+    def png(self, tag: str, png: bytes) -> None:
+        """A figure already rendered to PNG (as saved beside the run): not drawn twice."""
+        if self.writer is not None:
+            self.writer.add_image(tag, plt.imread(io.BytesIO(png), format="png"), dataformats="HWC")
 
     def hparams(self, hp: dict, metrics: dict) -> None:
         """Write the HParams summaries into this writer's own directory (not a sub-run,
         which is what ``SummaryWriter.add_hparams`` would create), so sweep members line up
         in the HParams tab."""
-        if not self._ready(wait=True):
+        if self.writer is None:
             return
         from torch.utils.tensorboard.summary import hparams
 
@@ -90,6 +61,6 @@ class Logger:
             self.writer.add_scalar(k, v, 0)
 
     def close(self) -> None:
-        if self._ready(wait=True):
+        if self.writer is not None:
             self.writer.flush()
             self.writer.close()
