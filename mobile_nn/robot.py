@@ -75,23 +75,6 @@ def accessibility_matrix(theta: torch.Tensor, L: float) -> torch.Tensor:
     return torch.stack(rows, dim=-2)
 
 
-def _exact_cumsum(q0: torch.Tensor, u: torch.Tensor) -> bool:
-    """Whether a cumulative sum reproduces the Euler loop's additions exactly: float64 on
-    the CPU (sequential, accumulated in float64; float32 would accumulate in float64 and
-    a CUDA scan reassociates), no autograd, q0 already of the output's batch shape, and no
-    -0.0 in q0 (the scan starts from +0.0 and 0.0 + -0.0 = +0.0)."""
-    if not (q0.dtype == u.dtype == torch.float64 and q0.device.type == u.device.type == "cpu"
-            and q0.dim() >= 1 and u.dim() >= 2 and q0.shape[-1] == 3 and u.shape[-1] == 2):
-        return False
-    if torch.is_grad_enabled() and (q0.requires_grad or u.requires_grad):
-        return False
-    # u's batch shape must broadcast to q0's (by hand: torch.broadcast_shapes imports sympy)
-    bq, bu = q0.shape[:-1], u.shape[:-2]
-    if len(bu) > len(bq) or any(a not in (1, b) for a, b in zip(reversed(bu), reversed(bq))):
-        return False
-    return not bool(((q0 == 0) & torch.signbit(q0)).any())
-
-
 @dataclass(frozen=True)
 class Unicycle:
     """Forward-Euler discretisation of eq. 4 with sample time ``Ts``.
@@ -128,31 +111,20 @@ class Unicycle:
     def rollout(self, q0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Integrate wheel speeds u (..., N, 2) from q0 (..., 3); returns (..., N+1, 3).
 
-        Bit-for-bit the same as :meth:`rollout_steps`, computed with cumulative sums when
-        that is exact (see :func:`_exact_cumsum`)."""
-        if not _exact_cumsum(q0, u):
-            return self.rollout_steps(q0, u)
+        The Euler steps of :meth:`step` batched over time: the headings do not depend on
+        x, y, so they and then x, y are cumulative sums (the same additions as a loop of
+        :meth:`step`, in float64 equal to it to rounding; differentiable)."""
         u = u.expand(*q0.shape[:-1], *u.shape[-2:])
         th = self._headings(q0[..., 2], u)
-        v = (u[..., 0] + u[..., 1]) / 2.0  # the same operations as wheels_to_body / step
+        v = (u[..., 0] + u[..., 1]) / 2.0
         x = torch.cumsum(torch.cat((q0[..., 0, None], self.Ts * (v * torch.cos(th[..., :-1]))), -1), -1)
         y = torch.cumsum(torch.cat((q0[..., 1, None], self.Ts * (v * torch.sin(th[..., :-1]))), -1), -1)
         return torch.stack((x, y, th), dim=-1)
 
-    def rollout_steps(self, q0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """:meth:`rollout` as a loop over :meth:`step` (the reference definition)."""
-        qs = [q0]
-        for k in range(u.shape[-2]):
-            qs.append(self.step(qs[-1], u[..., k, :]))
-        return torch.stack(qs, dim=-2)
-
     def _headings(self, th0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """theta (..., N+1) of :meth:`rollout`: it does not depend on x, y."""
-        th = torch.empty(u.shape[:-2] + (u.shape[-2] + 1,), dtype=u.dtype)
-        th[..., 0] = th0
-        # Ts * ((vr - vl) / L) as in step, written in place (this runs on every PRBS draw)
-        torch.sub(u[..., 0], u[..., 1], out=th[..., 1:]).div_(self.L).mul_(self.Ts)
-        return th.cumsum_(-1)
+        """theta (..., N+1) of :meth:`rollout`."""
+        w = self.Ts * ((u[..., 0] - u[..., 1]) / self.L)
+        return torch.cumsum(torch.cat((th0[..., None], w), -1), -1)
 
     def rollout_inside(self, q0: torch.Tensor, u: torch.Tensor, lo: torch.Tensor,
                        hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -161,7 +133,7 @@ class Unicycle:
         For a batch q0 (B, 3), u (B, N, 2) returns ``ok`` (B,) and ``rollout(q0, u)[ok]``;
         the headings are checked first so x, y are only integrated for the few
         rollouts whose heading stays inside (rejection sampling keeps ~0.1%)."""
-        if not _exact_cumsum(q0, u) or q0.dim() != 2 or u.dim() != 3 or q0.shape[0] != u.shape[0]:
+        if q0.dim() != 2 or u.dim() != 3 or q0.shape[0] != u.shape[0]:
             q = self.rollout(q0, u)
             ok = ((q > lo) & (q < hi)).all(dim=-1).all(dim=-1)
             return ok, q[ok]

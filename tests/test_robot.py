@@ -117,36 +117,38 @@ def test_jacobian_u_matches_autograd():
             assert torch.allclose(J[i, j], Ja, atol=1e-14)
 
 
-def _bits(t):
-    return t.view(torch.int64)  # torch.equal treats -0.0 == 0.0; compare the bits
+def _step_loop(robot, q0, u):
+    qs = [q0.expand(*u.shape[:-2], 3) if u.dim() > q0.dim() else q0]
+    for k in range(u.shape[-2]):
+        qs.append(robot.step(qs[-1], u[..., k, :]))
+    return torch.stack(qs, dim=-2)
 
 
 @pytest.mark.parametrize("seed", range(40))
-def test_rollout_is_bit_identical_to_the_step_loop(seed):
-    """rollout integrates with cumulative sums; it must give exactly the loop's additions."""
+def test_rollout_matches_the_step_loop(seed):
+    """rollout integrates with cumulative sums, the loop's additions batched over time: the
+    same poses to rounding (1e-12 relative to the largest coordinate, in float64)."""
     gen = torch.Generator().manual_seed(seed)
     robot = Unicycle(L=float(_rand(gen, 1, lo=0.05, hi=1.0)), Ts=float(_rand(gen, 1, lo=0.001, hi=0.5)))
     B, N = int(torch.randint(1, 200, (1,), generator=gen)), int(torch.randint(0, 300, (1,), generator=gen))
     q0 = _rand(gen, B, 3, lo=-5, hi=5)
     u = _rand(gen, B, N, 2, lo=-2, hi=2)
-    assert torch.equal(_bits(robot.rollout(q0, u)), _bits(robot.rollout_steps(q0, u)))
+
+    def close(a, b):
+        return a.shape == b.shape and bool(((a - b).abs() <= 1e-12 * (1 + b.abs().max())).all())
+    assert close(robot.rollout(q0, u), _step_loop(robot, q0, u))
     # broadcast inputs, a single robot, extra leading dims
-    assert torch.equal(_bits(robot.rollout(q0, u[0])), _bits(robot.rollout_steps(q0, u[0])))
-    assert torch.equal(_bits(robot.rollout(q0[0], u[0])), _bits(robot.rollout_steps(q0[0], u[0])))
+    assert close(robot.rollout(q0, u[0]), _step_loop(robot, q0, u[0].expand(B, N, 2)))
+    assert close(robot.rollout(q0[0], u[0]), _step_loop(robot, q0[0], u[0]))
     q4, u4 = q0.reshape(B, 1, 3).expand(B, 2, 3), u.reshape(B, 1, N, 2).expand(B, 2, N, 2)
-    assert torch.equal(_bits(robot.rollout(q4, u4)), _bits(robot.rollout_steps(q4, u4)))
+    assert close(robot.rollout(q4, u4), _step_loop(robot, q4, u4))
 
 
-def test_rollout_fallbacks_match_the_step_loop():
+def test_rollout_is_differentiable_and_checks_shapes():
     robot = Unicycle()
     gen = torch.Generator().manual_seed(0)
     u = _rand(gen, 5, 40, 2)
     q0 = _rand(gen, 5, 3)
-    q0[0] = torch.tensor([-0.0, 0.0, -0.0], dtype=F64)  # the loop keeps -0.0
-    assert torch.equal(_bits(robot.rollout(q0, u)), _bits(robot.rollout_steps(q0, u)))
-    assert torch.signbit(robot.rollout(q0, u)[0, 0]).tolist() == [True, False, True]
-    q32, u32 = q0.float(), u.float()
-    assert torch.equal(robot.rollout(q32, u32).view(torch.int32), robot.rollout_steps(q32, u32).view(torch.int32))
     qg, ug = q0.clone().requires_grad_(True), u.clone().requires_grad_(True)
     robot.rollout(qg, ug).sum().backward()
     assert qg.grad is not None and ug.grad is not None
@@ -164,8 +166,8 @@ def test_rollout_inside_is_the_filtered_rollout(seed):
     lo = torch.tensor([-0.25, -1.25, -4.85], dtype=F64)
     hi = torch.tensor([1.75, 1.25, 2.05], dtype=F64)
     ok, q = robot.rollout_inside(q0, u, lo, hi)
-    full = robot.rollout_steps(q0, u)
+    full = _step_loop(robot, q0, u)
     want = ((full > lo) & (full < hi)).all(dim=-1).all(dim=-1)
     assert not want[0] and 0 < int(want.sum()) < 500
     assert torch.equal(ok, want)
-    assert torch.equal(_bits(q), _bits(full[want]))
+    assert torch.allclose(q, full[want], rtol=0, atol=1e-12)

@@ -153,7 +153,7 @@ def _generate_reference(exc, robot, gen, n_sequences=None, dtype=torch.float64):
         m = int(exc.batch) if exc.box is not None else want - got
         u = torch.stack([_prbs_reference(gen, m, exc.n_patterns, *exc.level_range, exc.hold, exc.small_amplitude,
                                          exc.small_hold, dtype) for _ in range(2)], dim=-1)
-        q = robot.rollout_steps(q0.expand(m, 3), u)
+        q = robot.rollout(q0.expand(m, 3), u)
         trials += m
         if exc.box is not None:
             blo, bhi = (torch.tensor(list(b), dtype=dtype) for b in exc.box)
