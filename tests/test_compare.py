@@ -10,7 +10,8 @@ import torch
 
 from _util import REPO, run_train, train_env
 from mobile_nn.app import load_run_models
-from mobile_nn.control import closed_loop, train_controller
+from mobile_nn.control import rollout, train_controller
+from mobile_nn.members import Members
 from mobile_nn.models import MLPController
 from mobile_nn.optim import StageConfig
 from mobile_nn.trajectories import get
@@ -84,6 +85,11 @@ def test_jacobian_plant_group(tmp_path):
     assert yaml.safe_load((run / "config.yaml").read_text())["controller"]["jacobian"] == "plant"
 
 
+def _train(c, robot, ref, q0, cfg, **kw):
+    return train_controller(Members([c]), None, robot, ref.q_ext, q0, ref.n_steps, cfg, jacobian="plant",
+                            progress=False, **kw)
+
+
 def test_horizon_loss_looks_ahead(robot, scaling):
     """H = 1 is the paper's one-step loss; H > 1 changes the gradient (it sees further
     reference samples) and still trains; invalid H is refused."""
@@ -94,17 +100,17 @@ def test_horizon_loss_looks_ahead(robot, scaling):
     out = {}
     for H in (1, 3):
         c = MLPController(scaling, generator=torch.Generator().manual_seed(0))
-        train_controller(c, None, robot, ref, q0, cfg, jacobian="plant", horizon=H, progress=False)
-        out[H] = closed_loop(c, robot, ref, q0).q
+        _train(c, robot, ref, q0, cfg, horizon=H)
+        with torch.no_grad():
+            out[H] = rollout(c, robot, ref.q_ext, q0, ref.n_steps).q
     assert not torch.equal(out[1], out[3])
     c = MLPController(scaling, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match="horizon"):
-        train_controller(c, None, robot, ref, q0, cfg, jacobian="plant", horizon=0, progress=False)
+        _train(c, robot, ref, q0, cfg, horizon=0)
     with pytest.raises(ValueError, match="lookahead"):
-        train_controller(c, None, robot, ref, q0, cfg, jacobian="plant", horizon=20, progress=False)
+        _train(c, robot, ref, q0, cfg, horizon=20)
     with pytest.raises(ValueError, match="batched"):
-        train_controller(c, None, robot, ref, q0, StageConfig(epochs=1, mode="per_pattern"), jacobian="plant",
-                         horizon=2, progress=False)
+        _train(c, robot, ref, q0, StageConfig(epochs=1, mode="per_pattern"), horizon=2)
 
 
 def test_horizon_one_equals_default(robot, scaling):
@@ -114,6 +120,6 @@ def test_horizon_one_equals_default(robot, scaling):
     cfg = StageConfig(epochs=2, lr=0.01, keep_best=False)
     a = MLPController(scaling, generator=torch.Generator().manual_seed(1))
     b = MLPController(scaling, generator=torch.Generator().manual_seed(1))
-    train_controller(a, None, robot, ref, q0, cfg, jacobian="plant", progress=False)
-    train_controller(b, None, robot, ref, q0, cfg, jacobian="plant", horizon=1, progress=False)
+    _train(a, robot, ref, q0, cfg)
+    _train(b, robot, ref, q0, cfg, horizon=1)
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
