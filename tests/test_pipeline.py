@@ -107,7 +107,7 @@ def test_checkpoints_load_weights_only(smoke_run, name, kind, n_inputs):
 def test_checkpoints_rebuild_the_models(smoke_run, rollout):
     """The saved controller, driven in closed loop again, reproduces the saved rollout."""
     from mobile_nn.checkpoint import load_checkpoint, load_into
-    from mobile_nn.control import closed_loop
+    from mobile_nn import control  # (the fixture `rollout` is the saved one)
     from mobile_nn.models import MLPController, ModifiedElman
     from mobile_nn.scaling import Scaling
     from mobile_nn.trajectories import Lemniscate
@@ -122,7 +122,8 @@ def test_checkpoints_rebuild_the_models(smoke_run, rollout):
     N = rollout["u"].shape[0]
     ref = Lemniscate().reference(N, robot.Ts)
     assert np.allclose(ref.q.numpy(), rollout["q_ref"], atol=1e-12)
-    ro = closed_loop(ctrl, robot, ref, torch.as_tensor(rollout["q"][0]))
+    with torch.no_grad():
+        ro = control.rollout(ctrl, robot, ref.q_ext, torch.as_tensor(rollout["q"][0]), ref.n_steps)
     assert np.allclose(ro.u.numpy(), rollout["u"], atol=1e-10)
     assert np.allclose(ro.q.numpy(), rollout["q"], atol=1e-10)
 
