@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from mobile_nn.models import MLPController, ModifiedElman, Predictor
+from mobile_nn.models import MLPController, ModifiedElman
 from mobile_nn.models.mlp import INPUTS
 
 F64 = torch.float64
@@ -115,17 +115,38 @@ def test_context_recurrence_by_hand(scaling):
     assert h_h.abs().max() > 0  # the context really carried something
 
 
-def test_record_states_fast_path_equals_generic_loop(scaling):
+@pytest.mark.parametrize("S", [(3,), (), (2, 2)])
+@pytest.mark.parametrize("parallel", [False, True], ids=["series-parallel", "parallel"])
+def test_record_states_is_the_step_loop_for_any_leading_shape(scaling, S, parallel):
+    # the identification stages train on these recordings (the parallel stage on the free
+    # run): the one generic loop, over any leading shape, is the step-by-step recurrence
+    p = ModifiedElman(scaling, generator=_gen(5))
+    n = int(torch.tensor(S).prod()) if S else 1
+    u, q = _sequence(S=n, T=20)
+    u, q = u.reshape(S + (20, 2)), q.reshape(S + (21, 3))
+    with torch.no_grad():
+        pred, (q_in, hco, h) = p.record_states(u, None if parallel else q, q0=q[..., 0, :], parallel=parallel)
+        assert pred.shape == q_in.shape == S + (20, 3) and hco.shape == h.shape == S + (20, 6)
+        state, qk = p.initial_state(S), q[..., 0, :]
+        for k in range(20):
+            if not parallel:
+                qk = q[..., k, :]
+            assert torch.equal(q_in[..., k, :], qk)
+            assert torch.equal(hco[..., k, :], state[0]) and torch.equal(h[..., k, :], state[1])
+            qk, state = p.step(u[..., k, :], qk, state)
+            assert torch.equal(pred[..., k, :], qk)
+
+
+def test_record_states_leaves_autograd_to_the_caller(scaling):
     p = ModifiedElman(scaling, generator=_gen(1))
-    u, q = _sequence(S=3, T=25)
-    fast_pred, fast_states = p.record_states(u, q)
-    slow_pred, slow_states = Predictor.record_states(p, u, q)
-    assert fast_pred.shape == slow_pred.shape == (3, 25, 3)
-    assert len(fast_states) == len(slow_states) == 3
-    assert torch.allclose(fast_pred, slow_pred, atol=1e-12, rtol=0)
-    for a, b in zip(fast_states, slow_states):
-        assert a.shape == b.shape
-        assert torch.allclose(a, b, atol=1e-12, rtol=0)
+    u, q = _sequence(S=2, T=6)
+    pred, states = p.record_states(u, q)
+    assert pred.requires_grad and all(s.requires_grad for s in states[1:])
+    pred.sum().backward()
+    assert p.VH.grad is not None and p.VH.grad.abs().sum() > 0
+    with torch.no_grad():
+        pred, states = p.record_states(u, q)
+    assert not pred.requires_grad and not any(s.requires_grad for s in states)
 
 
 def test_record_states_parallel_feeds_back_own_output(scaling):
@@ -265,18 +286,3 @@ def test_metadata_is_plain(scaling):
     assert p.metadata()["kind"] == "elman" and p.metadata()["n_inputs"] == 5
     assert c.metadata()["kind"] == "mlp" and c.metadata()["n_inputs"] == 8
     assert p.metadata()["scaling"] == scaling.as_dict()
-
-
-@pytest.mark.parametrize("S", [(3,), (), (2, 2)])
-def test_scripted_free_run_equals_the_eager_loop_bit_for_bit(scaling, S):
-    # the parallel stage trains on these recordings: the scripted loop (3-D tensors, the
-    # wheel-speed scaling hoisted out of it) must give the eager step's numbers exactly
-    p = ModifiedElman(scaling, generator=_gen(5))
-    u, q = _sequence(S=int(torch.tensor(S).prod()) if S else 1, T=30)
-    u, q0 = u.reshape(S + (30, 2)), q[:, 0].reshape(S + (3,))
-    fast_pred, fast_states = p.record_states(u, None, q0=q0, parallel=True)
-    slow_pred, slow_states = Predictor.record_states(p, u, None, q0=q0, parallel=True)
-    assert fast_pred.shape == slow_pred.shape == S + (30, 3)
-    assert torch.equal(fast_pred, slow_pred)
-    for a, b in zip(fast_states, slow_states):
-        assert torch.equal(a, b)
