@@ -3,11 +3,15 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from _util import run_train
-from mobile_nn.app import build_parts, validate
+from mobile_nn.app import build_parts, run_config, stage_config, validate
+from mobile_nn.config import ControllerTraining, RunConfig
 from mobile_nn.errors import ConfigError
+from mobile_nn.lm import LevenbergMarquardt
+from mobile_nn.optim import StageConfig
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 GROUPS = ("robot", "excitation", "predictor", "identification", "controller", "trajectory", "experiment")
@@ -84,13 +88,53 @@ def test_paper_experiment():
     sp, par = cfg.identification.series_parallel, cfg.identification.parallel
     assert sp.epochs == 1900 and par.epochs == 3357
     assert sp.lr == pytest.approx(0.1) and par.lr == pytest.approx(0.1)
-    assert sp.optimizer == par.optimizer == "sgd"
+    for node in (sp.optimizer, par.optimizer, cfg.controller.optimizer):
+        assert node._target_ == "torch.optim.SGD" and node._partial_ is True
     assert sp.mode == par.mode == "per_pattern"
     assert cfg.controller.epochs == 5329
     assert cfg.controller.lr == pytest.approx(0.1)
     assert cfg.excitation.n_sequences == 1
     assert cfg.predictor.context_gain_max is None
     validate(cfg)
+    rc = run_config(cfg)
+    for stage in (rc.series_parallel, rc.parallel, rc.controller.stage):
+        opt = stage.optimizer([torch.zeros(1, requires_grad=True)], lr=stage.lr)
+        assert type(opt) is torch.optim.SGD and opt.param_groups[0]["lr"] == pytest.approx(0.1)
+
+
+def test_run_config_is_the_typed_settings():
+    cfg = _compose("experiment=smoke", "seed=4", "population=3", "dtype=float32", "controller.horizon=2")
+    validate(cfg)
+    rc = run_config(cfg)
+    assert isinstance(rc, RunConfig) and isinstance(rc.controller, ControllerTraining)
+    assert rc.seed == 4 and rc.population == 3 and rc.seeds == [4, 5, 6]
+    assert rc.torch_dtype == torch.float32
+    assert rc.controller.horizon == 2 and rc.controller.jacobian == "predictor"
+    assert rc.controller.train_robots == cfg.controller.train_robots
+    assert rc.controller.start_noise == tuple(cfg.controller.start_noise)
+    sp = rc.series_parallel
+    assert isinstance(sp, StageConfig) and sp.epochs == cfg.identification.series_parallel.epochs
+    assert sp.updates_per_epoch == cfg.identification.series_parallel.updates_per_epoch
+    assert rc.parallel.epochs == cfg.identification.parallel.epochs and rc.controller.stage.epochs == cfg.controller.epochs
+    assert rc.hparams["seed"] == 4 and rc.hparams["predictor.hidden"] == cfg.predictor.hidden
+
+
+def test_stage_config_builds_the_optimizer_node():
+    cfg = _compose("experiment=smoke")
+    sp = stage_config(cfg, "identification.series_parallel")
+    opt = sp.optimizer([torch.zeros(2, requires_grad=True)], lr=sp.lr)
+    assert isinstance(opt, LevenbergMarquardt) and opt.damping == cfg.identification.series_parallel.optimizer.damping
+    assert isinstance(stage_config(cfg, "identification.parallel").optimizer([torch.zeros(1, requires_grad=True)],
+                                                                           lr=0.1), torch.optim.Adam)
+    cfg = _compose("experiment=smoke", "controller.optimizer._target_=torch.optim.SGD", "+controller.optimizer.momentum=0.5")
+    opt = stage_config(cfg, "controller").optimizer([torch.zeros(1, requires_grad=True)], lr=0.1)
+    assert type(opt) is torch.optim.SGD and opt.param_groups[0]["momentum"] == 0.5
+    for bad, why in (("controller.optimizer=foo", "must be a node with _target_"),
+                     ("controller.optimizer._target_=torch.optim.Nope", "controller.optimizer"),
+                     ("+controller.optimizer.nope=1", "nope")):
+        with pytest.raises(ConfigError, match=why) as ei:
+            stage_config(_compose("experiment=smoke", bad), "controller")
+        assert "\n" not in str(ei.value) and "controller.optimizer" in str(ei.value)
 
 
 def test_smoke_experiment_is_small():
