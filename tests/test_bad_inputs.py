@@ -84,6 +84,13 @@ ROWS = [
     # invalid enums
     ("train", "identification.series_parallel.optimizer=foo", "identification.series_parallel.optimizer", CLI),
     ("train", "controller.optimizer=foo", "controller.optimizer", False),
+    # optimisers that do not fit the stage (app.stage_config)
+    ("train", "identification.parallel.optimizer._target_=torch.optim.LBFGS population=2",
+     "identification.parallel.optimizer", CLI),  # one line search for all members would couple them
+    ("train", "controller.optimizer._target_=mobile_nn.lm.LevenbergMarquardt", "controller.optimizer", CLI),
+    ("train", "identification.series_parallel.mode=per_pattern", "identification.series_parallel.optimizer",
+     CLI),  # the default Levenberg-Marquardt takes whole-batch steps
+    ("train", "controller.optimizer._target_=torch.optim.LBFGS", "controller.optimizer", False),  # needs a closure
     ("train", "controller.mode=foo", "controller.mode", False),
     ("train", "identification.parallel.mode=foo", "identification.parallel.mode", False),
     ("train", "identification.parallel.schedule=foo", "identification.parallel.schedule", False),
@@ -223,7 +230,8 @@ def cli_results(smoke_run, tmp_path_factory):
 def test_bad_input_on_the_command_line(script, override, key, cli, cli_results):
     proc, run_dir = cli_results[(script, override)]
     assert proc.returncode != 0, f"exit 0 for {override}"
-    assert proc.returncode in (2, 3), f"exit {proc.returncode} (2: config error, 3: checkpoint)\n{proc.stderr}"
+    want = 3 if script == "evaluate" and override.startswith("run=") else 2  # 2: config error, 3: checkpoint
+    assert proc.returncode == want, f"exit {proc.returncode}, not {want}\n{proc.stderr}"
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, f"stderr is not one line:\n{proc.stderr}"
     assert lines[0].startswith("error: ") and key in lines[0], lines[0]
