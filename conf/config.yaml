@@ -18,7 +18,7 @@ dtype: float64          # float64 | float32
 threads: 1              # torch intra-op threads; tiny networks run fastest on one
 progress: true          # tqdm bar per training stage
 figures: true           # write figures/ (and add them to TensorBoard)
-validation_sequences: 1 # held-out excitation sequences for predictor.validation_*
+validation_sequences: 5 # held-out excitation sequences for predictor.validation_* (>= 1)
 objective: tracking.mse # what train.py returns to a sweeper
 resume: null            # a run dir: continue that run where it stopped (its own config)
 checkpoint:

@@ -281,6 +281,8 @@ def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
         sc = StageConfig(optimizer=factory, **plain)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{key}.{e}") from None
+    if sc.gradient == "full" and sc.mode != "batched":
+        raise ConfigError(f"{key}.gradient=full needs {key}.mode=batched (per-pattern steps truncate by design)")
     residual, lbfgs = is_residual_optimizer(probe), isinstance(probe, torch.optim.LBFGS)
     if (residual or lbfgs) and sc.mode != "batched":
         raise ConfigError(f"{key}.optimizer: {node._target_} takes whole-batch steps; it needs {key}.mode=batched")

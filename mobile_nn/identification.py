@@ -25,7 +25,7 @@ from .optim import StageConfig, check_finite, is_residual_optimizer, lr_at, make
 from .robot import wrap_angle
 from .signals import ExcitationData
 
-__all__ = ["pose_sq_error", "predictor_mse", "train_predictor", "StageResult", "scaled_error"]
+__all__ = ["pose_sq_error", "predictor_mse", "h_step_mse", "train_predictor", "StageResult", "scaled_error"]
 
 
 #: An MSE this large (a robot ~1 km off its path) is divergence, even while still finite.
@@ -54,10 +54,17 @@ def _loss(predictor, u, q_in, state, q_t) -> torch.Tensor:
 
 def _residual(predictor, u, q_in, *state_and_target) -> torch.Tensor:
     """One pattern's residual, whose 0.5 |r|^2 averaged over patterns is :func:`_loss`
-    (for Levenberg-Marquardt)."""
+    (for Levenberg-Marquardt, truncated gradient)."""
     *state, q_t = state_and_target
     q_hat, _ = predictor.step(u, q_in, tuple(state))
     return scaled_error(predictor, q_t, q_hat)
+
+
+def _sequence_errors(predictor, u, q, parallel: bool) -> torch.Tensor:
+    """Every pattern's scaled error of whole sequences (..., T, 3), differentiable through
+    the recurrence (and, in parallel, the fed-back pose): the full gradient of eq. 14."""
+    pred, _ = _record(predictor, u, q, parallel)
+    return scaled_error(predictor, q[..., 1:, :], pred)
 
 
 def _record(predictor, u, q, parallel: bool):
@@ -70,6 +77,25 @@ def predictor_mse(members: Members, data: ExcitationData, parallel: bool) -> tor
     def mse(p, u, q):
         pred, _ = _record(p, u, q, parallel)
         return pose_sq_error(q[..., 1:, :], pred).mean()
+    return call(mse, [members], data.u, data.q)
+
+
+@torch.no_grad()
+def h_step_mse(members: Members, data: ExcitationData, horizon: int = 10) -> torch.Tensor:
+    """The mean, over every start point k of the sequences and the ``horizon`` steps after
+    it, of the free run's squared pose error: from the measured pose q(k) and the context
+    state the predictor reached running beside the robot, fed its own output for
+    ``horizon`` steps (what an H-step controller loss and online adaptation rely on).
+    Per member."""
+    def mse(p, u, q):
+        _, (q_in, *state) = _record(p, u, q, False)
+        K = u.shape[-2] - horizon + 1
+        q_k, st = q[..., :K, :], tuple(s[..., :K, :] for s in state)
+        err = 0.0
+        for j in range(horizon):
+            q_k, st = p.step(u[..., j:j + K, :], q_k, st)
+            err = err + pose_sq_error(q[..., j + 1:j + 1 + K, :], q_k).mean()
+        return err / horizon
     return call(mse, [members], data.u, data.q)
 
 
@@ -156,9 +182,12 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
                 mse = members.mean(pose_sq_error(q_t, pred))
             res.record(mse, ep, members, cfg.keep_best, stage)
             state = tuple(state)
-            if is_residual_optimizer(opt):
+            if cfg.gradient == "full":
+                _full_gradient_updates(members, data, cfg, opt, parallel, params, stage, ep)
+            elif is_residual_optimizer(opt):
+                flat = [x.flatten(-3, -2) for x in (data.u, q_in, *state, q_t)]  # one axis of patterns
                 for _ in range(cfg.updates_per_epoch):
-                    opt.step(members, _residual, data.u, q_in, *state, q_t)
+                    opt.step(members, _residual, *flat)
             else:
                 for idx in torch.arange(data.u.shape[-2]).tensor_split(cfg.updates_per_epoch):
                     args = (data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
@@ -187,6 +216,24 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
     res.best_state = None
     res.final_mse = final
     return res
+
+
+def _full_gradient_updates(members: Members, data, cfg: StageConfig, opt, parallel, params, stage, ep) -> None:
+    """``updates_per_epoch`` steps on the full-gradient loss: Levenberg-Marquardt on every
+    sequence's residuals, or a gradient optimiser on consecutive chunks of the sequences."""
+    if is_residual_optimizer(opt):
+        for _ in range(cfg.updates_per_epoch):
+            opt.step(members, lambda p, u, q: _sequence_errors(p, u, q, parallel).reshape(-1), data.u, data.q)
+        return
+    for idx in torch.arange(data.u.shape[-3]).tensor_split(min(cfg.updates_per_epoch, data.u.shape[-3])):
+        def closure():
+            opt.zero_grad(set_to_none=True)
+            loss = call(lambda p, u, q: 0.5 * (_sequence_errors(p, u, q, parallel) ** 2).sum(-1).mean(), [members],
+                        data.u[..., idx, :, :], data.q[..., idx, :, :])
+            loss.sum().backward()
+            check_finite(loss, params, stage, ep)
+            return loss
+        opt.step(closure)
 
 
 def _per_pattern_epoch(members: Members, data, opt, parallel, params, stage, ep) -> list[float]:

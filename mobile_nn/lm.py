@@ -15,7 +15,7 @@ import math
 from typing import Callable
 
 import torch
-from torch.func import functional_call, jacrev, vmap
+from torch.func import functional_call, jacfwd, jacrev, vmap
 
 from .members import Members, _Apply
 
@@ -73,12 +73,13 @@ class LevenbergMarquardt:
             members: the model(s) to update in place.
             residual: ``residual(model, *sample)`` -> (k,), the residual of one sample;
                 the loss is the mean over samples of 0.5 |r|^2.
-            args: the samples' inputs, each (..., d) with the same leading sample shape
-                (a population's with the member dimension in front).
+            args: the samples' inputs, each with the samples on its first axis (a
+                population's on its second, behind the member dimension).
 
-        Each sample's Jacobian row block comes from reverse mode (:func:`torch.func.jacrev`)
-        vmapped over the samples: k backward rows per sample instead of one forward tangent
-        per parameter over all samples. Returns the loss per member after the step.
+        Each sample's Jacobian row block is vmapped over the samples, from reverse mode
+        (:func:`torch.func.jacrev`, k backward rows) when a sample has fewer residuals k
+        than there are parameters, else from forward mode (:func:`torch.func.jacfwd`, one
+        tangent per parameter). Returns the loss per member after the step.
         """
         names = [k for k, v in members.params.items() if v.requires_grad]
         if self.lam is None:
@@ -88,7 +89,6 @@ class LevenbergMarquardt:
         wrapper = _Apply([members.module])
 
         def update(theta: dict, lam: torch.Tensor, *a):
-            a = tuple(x.reshape(-1, x.shape[-1]) for x in a)  # samples on one axis
             consts = {"m.0." + k: v for k, v in theta.items() if k not in names}
 
             def r(p: dict, *sample) -> torch.Tensor:
@@ -99,8 +99,10 @@ class LevenbergMarquardt:
                 return 0.5 * (vmap(r, in_dims=(None, *[0] * len(a)))(p, *a) ** 2).sum(-1).mean()
 
             p0 = {k: theta[k] for k in names}
-            J = vmap(jacrev(r), in_dims=(None, *[0] * len(a)))(p0, *a)  # each (N, k, *shape)
-            r0 = vmap(r, in_dims=(None, *[0] * len(a)))(p0, *a).reshape(-1)
+            r0 = vmap(r, in_dims=(None, *[0] * len(a)))(p0, *a)  # (N, k)
+            jac = jacrev if r0.shape[-1] < sum(v.numel() for v in p0.values()) else jacfwd
+            J = vmap(jac(r), in_dims=(None, *[0] * len(a)))(p0, *a)  # each (N, k, *shape)
+            r0 = r0.reshape(-1)
             Jf = torch.cat([J[k].reshape(r0.shape[0], -1) for k in names], 1)
             A = Jf.mT @ Jf
             d = A.diagonal()

@@ -13,6 +13,7 @@ from .errors import Diverged
 __all__ = ["StageConfig", "make_optimizer", "lr_at", "check_finite"]
 
 SCHEDULES = ("constant", "cosine")
+GRADIENTS = ("truncated", "full")
 
 
 @dataclass(frozen=True)
@@ -26,10 +27,13 @@ class StageConfig:
             a partial of one, built from a config's ``_target_`` + ``_partial_``), or
             :class:`~mobile_nn.lm.LevenbergMarquardt`, which needs the stage's residuals
             and runs ``updates_per_epoch`` iterations per epoch on the whole data.
-        mode: ``batched``: one update per epoch from the loss of every pattern at once
-            (recurrent state recorded in a no-gradient pass and treated as an input, as
-            eq. 15-26 do); ``per_pattern``: one update per pattern / per control step, the
-            paper's online rule.
+        mode: ``batched``: updates from the loss of every pattern at once;
+            ``per_pattern``: one update per pattern / per control step, the paper's online rule.
+        gradient: identification with ``batched``: ``truncated``: the recurrent state (and,
+            in parallel, the fed-back pose) is recorded in a no-gradient pass and treated as
+            an input, as eq. 15-26 do; ``full``: the gradient of each sequence's loss
+            through its whole recurrence (backpropagation through time: the context units
+            and, in parallel, the fed-back pose).
         schedule: ``constant`` or ``cosine`` decay of lr to ``lr * lr_final``.
         lr_final: final learning-rate factor of the cosine schedule.
         keep_best: restore the weights of the epoch with the lowest monitored MSE.
@@ -43,6 +47,7 @@ class StageConfig:
     lr: float = 0.01
     optimizer: Callable[..., Any] = field(default_factory=lambda: functools.partial(_torch_optim, "Adam"))
     mode: str = "batched"
+    gradient: str = "truncated"
     schedule: str = "constant"
     lr_final: float = 0.1
     keep_best: bool = True
@@ -61,6 +66,8 @@ class StageConfig:
             raise ValueError(f"optimizer must be an optimiser factory (_target_ + _partial_), got {self.optimizer!r}")
         if self.mode not in ("batched", "per_pattern"):
             raise ValueError(f"mode must be 'batched' or 'per_pattern', got {self.mode!r}")
+        if self.gradient not in GRADIENTS:
+            raise ValueError(f"gradient must be one of {GRADIENTS}, got {self.gradient!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if not (number(self.lr_final) and math.isfinite(self.lr_final) and 0 < self.lr_final <= 1):

@@ -26,7 +26,7 @@ from .checkpoint import StageCheckpoint, atomic_write_bytes, checkpoint_payload,
 from .config import RunConfig
 from .control import Rollout, rollout, train_controller
 from .errors import Diverged
-from .identification import StageResult, pose_sq_error, predictor_mse, train_predictor
+from .identification import StageResult, h_step_mse, pose_sq_error, predictor_mse, train_predictor
 from .members import Members, call
 from .metrics import tracking_metrics
 from .models.base import Controller, Predictor
@@ -206,7 +206,7 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
             save_outputs(out, preds.module, ctrls.module, parts.robot, ms[0].ref, ros[0])
         if cfg.figures:
             t = time.perf_counter()
-            figures(out, logger, parts.robot, ms[0].data, preds.member(0), sp.history[0], par.history[0],
+            figures(out, logger, parts.robot, ms[0].data, ms[0].validation, preds.member(0), sp.history[0], par.history[0],
                     ctrl.history[0], ms[0].ref, ros[0])
             timing["figures"] = time.perf_counter() - t
         metrics.update({k: v for k, v in per_seed[0].items() if k != "seed"})
@@ -245,7 +245,8 @@ def predictor_metrics(preds: Members, data: ExcitationData, val: ExcitationData)
     cols = {"predictor.series_parallel_mse": predictor_mse(preds, data, parallel=False),
             "predictor.parallel_mse": predictor_mse(preds, data, parallel=True),
             "predictor.validation_series_parallel_mse": predictor_mse(preds, val, parallel=False),
-            "predictor.validation_parallel_mse": predictor_mse(preds, val, parallel=True)}
+            "predictor.validation_parallel_mse": predictor_mse(preds, val, parallel=True),
+            "predictor.validation_h10_mse": h_step_mse(preds, val, 10)}
     cols = {k: preds.per_member(v) for k, v in cols.items()}
     rows = []
     for i in range(preds.n):
@@ -336,13 +337,16 @@ def write_population(out: Path, seeds: list[int], preds: Members, ctrls: Members
     atomic_write_bytes(out / "population_models.pt", buf.getvalue())
 
 
-def figures(out, logger, robot, data, predictor, sp_history, par_history, ctrl_history, ref, ro) -> None:
-    """The paper's figures 5-11 for one member, as PNGs and in TensorBoard."""
+def figures(out, logger, robot, data, val, predictor, sp_history, par_history, ctrl_history, ref, ro) -> None:
+    """The paper's figures 5-11 for one member, as PNGs and in TensorBoard, and Fig. 8's
+    free run on a held-out sequence (``val``'s first) beside it."""
     Ts, L = robot.Ts, robot.L
     u0, q0 = data.u[0], data.q[0]
+    uv, qv = val.u[0], val.q[0]
     with torch.no_grad():
         sp_pred, _ = predictor.record_states(u0, q0)
         par_pred, _ = predictor.record_states(u0, None, q0=q0[0], parallel=True)
+        val_pred, _ = predictor.record_states(uv, None, q0=qv[0], parallel=True)
     figs = {
         "fig05_excitation": plotting.excitation_figure(u0.numpy(), Ts, L),
         "fig06_predictor_series_parallel": plotting.predictor_figure(
@@ -354,6 +358,8 @@ def figures(out, logger, robot, data, predictor, sp_history, par_history, ctrl_h
                                           "controller (tracking)": PAPER["controller.train_mse"]}),
         "fig08_predictor_parallel": plotting.predictor_figure(
             q0.numpy(), par_pred.numpy(), Ts, "Fig. 8: predictor (parallel, free run) vs robot"),
+        "fig08_predictor_parallel_heldout": plotting.predictor_figure(
+            qv.numpy(), val_pred.numpy(), Ts, "Fig. 8 on held-out data: free run vs robot"),
         "fig09_tracking": plotting.tracking_figure(ref.q.numpy(), ro.q.numpy(), Ts),
         "fig10_controls": plotting.controls_figure(ro.u.numpy(), Ts, L),
         "fig11_errors": plotting.errors_figure(ref.q.numpy(), ro.q.numpy(), Ts),
