@@ -223,7 +223,7 @@ def _full_gradient_updates(members: Members, data, cfg: StageConfig, opt, parall
     sequence's residuals, or a gradient optimiser on consecutive chunks of the sequences."""
     if is_residual_optimizer(opt):
         for _ in range(cfg.updates_per_epoch):
-            opt.step(members, lambda p, u, q: _sequence_errors(p, u, q, parallel).reshape(-1), data.u, data.q)
+            opt.step(members, lambda p, u, q: _sequence_errors(p, u, q, parallel).flatten(-2), data.u, data.q)
         return
     for idx in torch.arange(data.u.shape[-3]).tensor_split(min(cfg.updates_per_epoch, data.u.shape[-3])):
         def closure():

@@ -71,15 +71,17 @@ class LevenbergMarquardt:
 
         Args:
             members: the model(s) to update in place.
-            residual: ``residual(model, *sample)`` -> (k,), the residual of one sample;
-                the loss is the mean over samples of 0.5 |r|^2.
+            residual: ``residual(model, *samples)`` -> (N, k), the residuals of N samples
+                (of one sample, (k,), for inputs without the sample axis); the loss is the
+                mean over samples of 0.5 |r|^2.
             args: the samples' inputs, each with the samples on its first axis (a
                 population's on its second, behind the member dimension).
 
-        Each sample's Jacobian row block is vmapped over the samples, from reverse mode
-        (:func:`torch.func.jacrev`, k backward rows) when a sample has fewer residuals k
-        than there are parameters, else from forward mode (:func:`torch.func.jacfwd`, one
-        tangent per parameter). Returns the loss per member after the step.
+        When a sample has fewer residuals k than there are parameters, each sample's
+        Jacobian rows come from reverse mode (:func:`torch.func.jacrev`, k backward rows)
+        vmapped over the samples; otherwise from forward mode over the whole batch
+        (:func:`torch.func.jacfwd`, one tangent per parameter). Returns the loss per
+        member after the step.
         """
         names = [k for k, v in members.params.items() if v.requires_grad]
         if self.lam is None:
@@ -96,12 +98,14 @@ class LevenbergMarquardt:
                 return functional_call(wrapper, states, (residual, *sample), strict=False)
 
             def loss(p: dict) -> torch.Tensor:
-                return 0.5 * (vmap(r, in_dims=(None, *[0] * len(a)))(p, *a) ** 2).sum(-1).mean()
+                return 0.5 * (r(p, *a) ** 2).sum(-1).mean()
 
             p0 = {k: theta[k] for k in names}
-            r0 = vmap(r, in_dims=(None, *[0] * len(a)))(p0, *a)  # (N, k)
-            jac = jacrev if r0.shape[-1] < sum(v.numel() for v in p0.values()) else jacfwd
-            J = vmap(jac(r), in_dims=(None, *[0] * len(a)))(p0, *a)  # each (N, k, *shape)
+            r0 = r(p0, *a)  # (N, k)
+            if r0.shape[-1] < sum(v.numel() for v in p0.values()):
+                J = vmap(jacrev(r), in_dims=(None, *[0] * len(a)))(p0, *a)  # each (N, k, *shape)
+            else:
+                J = jacfwd(r)(p0, *a)
             r0 = r0.reshape(-1)
             Jf = torch.cat([J[k].reshape(r0.shape[0], -1) for k in names], 1)
             A = Jf.mT @ Jf
