@@ -7,6 +7,7 @@ series_parallel:
     _partial_: true
     damping: 0.01
   mode: batched            # batched | per_pattern (the paper's rule; needs a first-order optimiser)
+  gradient: truncated      # truncated (eq. 15-26: recorded states as inputs) | full (through the recurrence)
   schedule: constant
   lr_final: 1.0
   keep_best: true
@@ -18,6 +19,7 @@ parallel:
     _target_: torch.optim.Adam
     _partial_: true
   mode: batched
+  gradient: truncated
   schedule: constant
   lr_final: 1.0
   keep_best: true

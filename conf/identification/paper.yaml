@@ -6,6 +6,7 @@ series_parallel:
     _target_: torch.optim.SGD
     _partial_: true
   mode: per_pattern
+  gradient: truncated
   schedule: constant
   lr_final: 1.0
   keep_best: false
@@ -17,6 +18,7 @@ parallel:
     _target_: torch.optim.SGD
     _partial_: true
   mode: per_pattern
+  gradient: truncated
   schedule: constant
   lr_final: 1.0
   keep_best: false
