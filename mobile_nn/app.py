@@ -248,6 +248,8 @@ def validate(cfg: DictConfig) -> None:
     one_of("controller.adapt_error", ["measured", "model"])
 
     # ---------------------------------------------------------------- training stages
+    positive("identification.restarts", integer=True)
+    positive("identification.restart_epochs", integer=True)
     for stage in STAGES:
         _require_positive(cfg, f"{stage}.epochs", integer=True, allow_zero=True)
         _require_positive(cfg, f"{stage}.lr")
@@ -311,6 +313,8 @@ def run_config(cfg: DictConfig) -> RunConfig:
                      validation_sequences=int(cfg.get("validation_sequences", 1)),
                      checkpoint_every=int((cfg.get("checkpoint") or {}).get("every", 25)),
                      kill_after=(cfg.get("debug") or {}).get("kill_after"),
+                     restarts=int(cfg.identification.get("restarts", 1)),
+                     restart_epochs=int(cfg.identification.get("restart_epochs", 10)),
                      series_parallel=stage_config(cfg, "identification.series_parallel", population),
                      parallel=stage_config(cfg, "identification.parallel", population), controller=ctrl,
                      hparams=flat_hparams({k: plain[k] for k in keep if k in plain}))

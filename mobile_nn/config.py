@@ -55,6 +55,8 @@ class RunConfig:
         validation_sequences: held-out excitation sequences.
         checkpoint_every: epochs between stage checkpoints (0: end of stage only).
         kill_after: fault injection for tests, ``"<stage>:<epoch>"``.
+        restarts: initial predictors tried per member (1: the run's own draw only).
+        restart_epochs: series-parallel epochs the candidates get before the best is kept.
         series_parallel, parallel: the identification stages.
         controller: the controller's training.
         hparams: the flat hyperparameters recorded in TensorBoard.
@@ -69,6 +71,8 @@ class RunConfig:
     validation_sequences: int = 1
     checkpoint_every: int = 25
     kill_after: str | None = None
+    restarts: int = 1
+    restart_epochs: int = 10
     series_parallel: StageConfig = field(default_factory=StageConfig)
     parallel: StageConfig = field(default_factory=StageConfig)
     controller: ControllerTraining = field(default_factory=ControllerTraining)

@@ -102,6 +102,7 @@ class LevenbergMarquardt:
 
             p0 = {k: theta[k] for k in names}
             r0 = r(p0, *a)  # (N, k)
+            f0 = 0.5 * (r0 ** 2).sum(-1).mean()
             if r0.shape[-1] < sum(v.numel() for v in p0.values()):
                 J = vmap(jacrev(r), in_dims=(None, *[0] * len(a)))(p0, *a)  # each (N, k, *shape)
             else:
@@ -117,7 +118,7 @@ class LevenbergMarquardt:
                 n = p0[k].numel()
                 new[k] = p0[k] + lr * delta[o:o + n].reshape(p0[k].shape)
                 o += n
-            f0, f1 = loss(p0), loss(new)
+            f1 = loss(new)
             ok = f1 < f0  # a NaN trial is never accepted
             out = {k: torch.where(ok, new[k], p0[k]) for k in names}
             lam = torch.where(ok, lam * self.decrease, lam * self.increase).clamp(lo, hi)

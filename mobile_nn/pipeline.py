@@ -9,6 +9,7 @@ A population (``population=N``) is this same run, batched: member i is built wit
 """
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 import shutil
@@ -62,7 +63,7 @@ class Member:
     seed: int
     data: ExcitationData
     validation: ExcitationData
-    predictor: Predictor
+    predictors: list[Predictor]  # the identification's start candidates; the first is the run's
     controller: Controller
     ref_train: Reference
     q0_train: torch.Tensor
@@ -87,7 +88,8 @@ def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
     data = exc.generate(robot, g_exc, dtype=dtype)
     val = exc.generate(robot, g_val, n_sequences=cfg.validation_sequences, dtype=dtype)
     scaling = Scaling.from_design(exc.u_range, exc.box, robot.Ts, robot.L, q_data=data.q)
-    predictor = parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
+    predictors = [parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
+                  for _ in range(cfg.restarts)]
     controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
     traj, cc = parts.trajectory, cfg.controller
     if hasattr(traj, "batch"):
@@ -99,7 +101,7 @@ def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
         ref = ref_train = traj.reference(n_steps, robot.Ts, lookahead=max(8, cc.horizon + 2), dtype=dtype)
         q0 = torch.tensor(traj.start_pose(), dtype=dtype)
         q0_train = _start_poses(q0, cc.train_robots, cc.start_noise, g_ctrl)
-    return Member(seed, data, val, predictor, controller, ref_train, q0_train, ref, q0)
+    return Member(seed, data, val, predictors, controller, ref_train, q0_train, ref, q0)
 
 
 def _start_poses(q0: torch.Tensor, n: int, noise, gen: torch.Generator) -> torch.Tensor:
@@ -166,7 +168,12 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
         ms = [build_member(parts, cfg, s) for s in cfg.seeds]
         timing["setup"] = time.perf_counter() - t
         data, val = _data([m.data for m in ms], stacked), _data([m.validation for m in ms], stacked)
-        preds = Members([m.predictor for m in ms], stacked)
+        if cfg.restarts > 1:
+            t = time.perf_counter()
+            preds = Members(best_starts(ms, cfg), stacked)
+            timing["restarts"] = time.perf_counter() - t
+        else:
+            preds = Members([m.predictors[0] for m in ms], stacked)
         ctrls = Members([m.controller for m in ms], stacked)
 
         # ---------------------------------------------------------------- identification
@@ -231,6 +238,21 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
         logger.close()
         write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def best_starts(ms: list[Member], cfg: RunConfig) -> list[Predictor]:
+    """Multi-start identification: every member's ``restarts`` candidate initial predictors
+    are trained together (one population) for ``restart_epochs`` epochs of the
+    series-parallel stage; each member keeps its candidate with the lowest series-parallel
+    MSE, which the stage then trains on. (Levenberg-Marquardt can sit on a plateau of the
+    loss for tens of epochs from one start and leave it quickly from another.)"""
+    k = cfg.restarts
+    cands = Members([p for m in ms for p in m.predictors], stacked=True)
+    data = _data([m.data for m in ms for _ in range(k)], stacked=True)
+    stage = dataclasses.replace(cfg.series_parallel, epochs=cfg.restart_epochs)
+    train_predictor(cands, data, stage, parallel=False, stage="restarts", progress=cfg.progress)
+    mse = predictor_mse(cands, data, parallel=False).reshape(len(ms), k)
+    return [cands.member(i * k + int(j)) for i, j in enumerate(mse.argmin(-1))]
 
 
 def failure_metrics(e: Exception) -> dict:

@@ -9,6 +9,7 @@ excitation:
   n_sequences: 1
 predictor:
   context_gain_max: null
+  features: pose           # the paper's inputs [VR, VL, x, y, theta]
 controller:
   epochs: 5329
   lr: 0.1

@@ -1,4 +1,6 @@
 # Offline identification: series-parallel, then parallel (eq. 14).
+restarts: 4               # initial predictors tried per run; the best after restart_epochs is trained on
+restart_epochs: 10
 series_parallel:
   epochs: 30               # each epoch: record the context states, then updates_per_epoch steps on all patterns
   lr: 1.0

@@ -1,4 +1,6 @@
 # The paper's recipe: per-pattern gradient descent, eta = 0.1, 1900 then 3357 epochs.
+restarts: 1
+restart_epochs: 10
 series_parallel:
   epochs: 1900
   lr: 0.1

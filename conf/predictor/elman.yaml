@@ -5,7 +5,7 @@ name: elman
 hidden: 6
 activation: bipolar        # bipolar | logistic | tanh
 target: increment          # increment (default) | absolute (the paper's literal output)
-features: pose             # pose: [VR, VL, x, y, theta] (paper) | trig: [VR, VL, x, y, cos, sin]
+features: trig             # trig: [VR, VL, x, y, cos, sin] | pose: [VR, VL, x, y, theta] (the paper)
 alpha_range: [0.0, 1.0]    # alpha, beta drawn once, kept fixed
 beta_range: [0.0, 1.0]
 context_gain_max: 2.0      # cap on beta/(1-alpha); null = the paper's free draw
