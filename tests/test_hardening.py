@@ -35,6 +35,7 @@ from mobile_nn import checkpoint as ckpt
 from mobile_nn.checkpoint import (StageCheckpoint, atomic_write_bytes, load_checkpoint, load_into,
                                   save_checkpoint)
 from mobile_nn.errors import CheckpointError
+from mobile_nn.identification import StageResult
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
@@ -212,8 +213,10 @@ def killed(tmp_path_factory) -> dict:
 @pytest.fixture(scope="module")
 def diverged(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("diverged")
-    cases = {"controller": ["controller.optimizer=sgd", "controller.lr=1e9"],
-             "series_parallel": ["identification.series_parallel.optimizer=sgd",
+    sgd = "optimizer._target_=torch.optim.SGD"
+    cases = {"controller": [f"controller.{sgd}", "controller.lr=1e9"],
+             "series_parallel": [f"identification.series_parallel.{sgd}",
+                                 "~identification.series_parallel.optimizer.damping",  # an LM argument
                                  "identification.series_parallel.lr=1e6"]}
     procs = _run_all([_cmd(TRAIN, *RUN, *ov, f"hydra.run.dir={root / s}") for s, ov in cases.items()])
     return {s: (p, root / s) for s, p in zip(cases, procs)}
@@ -244,14 +247,14 @@ def test_divergence_keeps_the_good_stage_checkpoints(diverged, reference):
     for s in ("series_parallel", "parallel"):
         st = torch.load(run_dir / "checkpoints" / f"{s}.pt", map_location="cpu", weights_only=True)
         assert st["done"] is True and _finite_state(st["state_dict"])
-        assert all(np.isfinite(st["history"]))
+        assert np.isfinite(st["history"]).all()
     final = torch.load(run_dir / "checkpoints" / "parallel.pt", weights_only=True)["state_dict"]
     ref = torch.load(reference / "predictor.pt", weights_only=True)["state_dict"]
     assert final.keys() == ref.keys() and all(torch.equal(final[k], ref[k]) for k in ref)
     # the diverging stage's own checkpoint predates the divergence and holds finite numbers
     st = torch.load(run_dir / "checkpoints" / "controller.pt", weights_only=True)
     assert st["done"] is False and st["epoch"] < step
-    assert _finite_state(st["state_dict"]) and all(np.isfinite(st["history"]))
+    assert _finite_state(st["state_dict"]) and np.isfinite(st["history"]).all()
     assert st["best_state"] is not None and _finite_state(st["best_state"])
 
 
@@ -263,7 +266,7 @@ def test_divergence_in_the_first_stage_keeps_its_last_checkpoint(diverged):
     st = torch.load(run_dir / "checkpoints" / "series_parallel.pt", weights_only=True)
     assert st["epoch"] < step and not st["done"]
     assert _finite_state(st["state_dict"]) and _finite_state(st["best_state"])
-    assert max(st["history"]) <= 1e6  # only MSEs below the divergence bound were recorded
+    assert max(map(max, st["history"])) <= 1e6  # only MSEs below the divergence bound were recorded
 
 
 # ---------------------------------------------------------------- 3. checkpoints and resume
@@ -398,14 +401,10 @@ def test_failed_checkpoint_write_keeps_the_previous_checkpoint(tmp_path, monkeyp
         with pytest.raises(OSError):
             save_checkpoint(path, model)
         with pytest.raises(OSError):
-            StageCheckpoint(tmp_path / "stage.pt").save(0, model, None, _Res())
+            StageCheckpoint(tmp_path / "stage.pt").save(0, model, None, StageResult(1, history=[[1.0]]))
     sd = load_checkpoint(path)["state_dict"]
     assert all(torch.equal(sd[k], before[k]) for k in before)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["predictor.pt"]
-
-
-class _Res:
-    history, best_mse, best_epoch, best_state = [1.0], 1.0, 0, None
 
 
 def test_sigkill_during_a_write_never_replaces_the_good_file(tmp_path):
