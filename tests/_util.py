@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Callable
 
 REPO = Path(__file__).resolve().parents[1]
 TRAIN = REPO / "scripts" / "train.py"
@@ -25,3 +27,25 @@ def run_train(run_dir: Path, *overrides: str, timeout: float = 300) -> subproces
     """Run scripts/train.py in a subprocess from the repo root and capture its output."""
     return subprocess.run(train_cmd(run_dir, *overrides), cwd=REPO, env=train_env(),
                           capture_output=True, text=True, timeout=timeout)
+
+
+def once_per_session(tmp_path_factory, name: str, make: Callable[[Path], None]) -> Path:
+    """``make(run_dir)`` once for the whole test session, for session and module fixtures:
+    with pytest-xdist the workers share one result (the first to get here trains, the
+    others wait for it) instead of each training its own copy of the same runs."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        run_dir = tmp_path_factory.mktemp(name) / "run"
+        make(run_dir)
+        return run_dir
+    from filelock import FileLock
+
+    root = tmp_path_factory.getbasetemp().parent  # the session's dir, above every worker's own
+    run_dir, done = root / name / "run", root / name / "done"
+    (root / name).mkdir(exist_ok=True)
+    with FileLock(str(root / name / "lock")):
+        if not done.exists():
+            if run_dir.exists():  # a worker that failed before left a partial run
+                shutil.rmtree(run_dir)
+            make(run_dir)
+            done.touch()
+    return run_dir

@@ -2,11 +2,8 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import sys
 from pathlib import Path
-from typing import Callable
 
 import pytest
 
@@ -17,29 +14,7 @@ for _p in (REPO, REPO / "tests"):
 
 import torch  # noqa: E402
 
-from _util import run_train  # noqa: E402
-
-
-def _once_per_session(tmp_path_factory, name: str, make: Callable[[Path], None]) -> Path:
-    """``make(run_dir)`` once for the whole test session: with pytest-xdist the workers
-    share one result (the first to get here trains, the others wait for it) instead of
-    each training its own copy of the same run."""
-    if not os.environ.get("PYTEST_XDIST_WORKER"):
-        run_dir = tmp_path_factory.mktemp(name) / "run"
-        make(run_dir)
-        return run_dir
-    from filelock import FileLock
-
-    root = tmp_path_factory.getbasetemp().parent  # the session's dir, above every worker's own
-    run_dir, done = root / name / "run", root / name / "done"
-    (root / name).mkdir(exist_ok=True)
-    with FileLock(str(root / name / "lock")):
-        if not done.exists():
-            if run_dir.exists():  # a worker that failed before left a partial run
-                shutil.rmtree(run_dir)
-            make(run_dir)
-            done.touch()
-    return run_dir
+from _util import once_per_session, run_train  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -49,7 +24,7 @@ def smoke_run(tmp_path_factory) -> Path:
         proc = run_train(run_dir, "experiment=smoke")
         assert proc.returncode == 0, f"smoke run failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
         assert (run_dir / "metrics.json").is_file()
-    return _once_per_session(tmp_path_factory, "smoke", make)
+    return once_per_session(tmp_path_factory, "smoke", make)
 
 
 #: a smoke run whose controller drives well enough for the policy / export / env tests
@@ -62,7 +37,7 @@ def policy_run(tmp_path_factory) -> Path:
     def make(run_dir):
         proc = run_train(run_dir, *POLICY_RUN_OVERRIDES, timeout=600)
         assert proc.returncode == 0, f"training failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
-    return _once_per_session(tmp_path_factory, "policy", make)
+    return once_per_session(tmp_path_factory, "policy", make)
 
 
 @pytest.fixture(scope="session")
