@@ -1,25 +1,43 @@
-"""population=N: N seeds in one process, each equal to the single run with that seed."""
+"""population=N: N seeds trained as one batched run (vmap over the stacked members), each
+member the single run with its seed.
+
+Member i starts from the very data and initial weights of the single run with seed
+``seed + i`` (checked bit for bit). Its updates are the single run's up to rounding: vmap
+batches the members' matrix products, which round differently in the last bits. Over the
+first updates of every stage that stays within 1e-9 relative (float64; checked in process
+for the default recipe and the variants that take other code paths). Over a whole run the
+training amplifies it: once the Levenberg-Marquardt damping is small a last-bit difference
+grows ~10x per step, so after a smoke run a member's metrics were seen up to 1.3e-3
+relative from its single run's (seed 8; ~1e-6 for seeds 4-6). The end-to-end comparisons
+therefore allow 1e-2 relative, which still tells every seed from the others (they differ
+by O(1)), and compare integers exactly.
+"""
+import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 
-from _util import run_train
+from _util import REPO, once_per_session, run_train
+from mobile_nn.app import build_parts, run_config, train_main, validate
+from mobile_nn.control import train_controller
+from mobile_nn.identification import train_predictor
+from mobile_nn.members import Members
+from mobile_nn.pipeline import build_member
+from mobile_nn.signals import ExcitationData
+
+E2E_REL = 1e-2  # a whole run, see the module docstring
+STEP_REL = {torch.float64: 1e-9, torch.float32: 1e-5}  # the first updates (float32: ~100 eps of 1.2e-7)
+# Levenberg-Marquardt in float32 solves J^T J in float32, whose condition number magnifies a
+# last-bit difference in J: 1.8e-4 relative after its first step (seen), 1e-2 after five
+LM_FLOAT32_FIRST_STEP_REL = 1e-3
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("population")
-    pop = root / "pop"
-    r = run_train(pop, "experiment=smoke", "figures=false", "population=3", "seed=4", "controller.epochs=6")
-    assert r.returncode == 0, r.stderr[-3000:]
-    singles = {}
-    for s in (4, 5, 6):
-        d = root / f"single_{s}"
-        r = run_train(d, "experiment=smoke", "figures=false", f"seed={s}", "controller.epochs=6")
-        assert r.returncode == 0, r.stderr[-3000:]
-        singles[s] = json.loads((d / "metrics.json").read_text())
-    return pop, json.loads((pop / "metrics.json").read_text()), singles
+def _compose(*overrides):
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        return compose("config", overrides=["experiment=smoke", "figures=false", "progress=false", *overrides])
 
 
 def _numeric(m):
@@ -27,51 +45,230 @@ def _numeric(m):
             and isinstance(v, (int, float)) and not isinstance(v, bool)}
 
 
+def _same_run(got: dict, want: dict) -> list[str]:
+    """Keys whose values differ: integers exactly, floats beyond E2E_REL."""
+    got, want = _numeric(got), _numeric(want)
+    assert set(got) == set(want), set(got) ^ set(want)
+    return [k for k, v in want.items()
+            if (got[k] != v if isinstance(v, int) else abs(got[k] - v) > E2E_REL * abs(v))]
+
+
+# ---------------------------------------------------------------- in process: the members' starts and first updates
+def _setup(*overrides, population=2, seed=7):
+    cfg = _compose(f"population={population}", f"seed={seed}", *overrides)
+    validate(cfg)
+    return build_parts(cfg), run_config(cfg)
+
+
+def _stack_data(ds):
+    return ExcitationData(torch.stack([d.u for d in ds]), torch.stack([d.q for d in ds]), ds[0].trials)
+
+
+def test_members_start_from_the_single_runs_data_and_weights():
+    parts, rc = _setup(population=3, seed=4)
+    assert rc.restarts > 1  # the identification's start candidates are compared too
+    ms = [build_member(parts, rc, s) for s in rc.seeds]
+    data = _stack_data([m.data for m in ms])
+    # how the run stacks them: the members' controllers, and every member's candidates
+    cands = Members([p for m in ms for p in m.predictors])
+    ctrls = Members([m.controller for m in ms])
+    assert cands.stacked and cands.n == 3 * rc.restarts and ctrls.n == 3
+    for i, s in enumerate(rc.seeds):
+        one = build_member(parts, dataclasses.replace(rc, seed=s, population=1), s)
+        assert torch.equal(data.u[i], one.data.u) and torch.equal(data.q[i], one.data.q)
+        assert torch.equal(ms[i].validation.q, one.validation.q)
+        assert torch.equal(ms[i].ref_train.q_ext, one.ref_train.q_ext) and torch.equal(ms[i].q0_train, one.q0_train)
+        pairs = [(ctrls, i, one.controller)] + [(cands, i * rc.restarts + j, p) for j, p in enumerate(one.predictors)]
+        for members, row, model in pairs:
+            sd = members.state_dict()
+            for k, v in model.state_dict().items():
+                assert torch.equal(sd[k][row], v), (s, row, k)
+    assert not torch.equal(data.u[0], data.u[1])  # the seeds' draws differ
+
+
+def _rel(a, b):
+    return float((a - b).abs().max() / b.abs().max())
+
+
+def _first_updates(parts, rc, stage: str, epochs: int = 5):
+    """Train ``stage`` for ``epochs`` epochs of one update each from the initial weights, as a
+    population and as each member's single run; the worst relative difference of the
+    trained parameters and of the recorded MSEs."""
+    if stage == "controller":
+        cc = rc.controller
+        cfg = dataclasses.replace(cc.stage, epochs=epochs, updates_per_epoch=1, stop_at_mse=None)
+
+        def train(ms, stacked):
+            c = Members([m.controller for m in ms], stacked)
+            p = Members([m.predictors[0] for m in ms], stacked)
+            stack = (lambda xs: torch.stack(xs)) if stacked else (lambda xs: xs[0])
+            res = train_controller(c, p if cc.jacobian == "predictor" else None, parts.robot,
+                                   stack([m.ref_train.q_ext for m in ms]), stack([m.q0_train for m in ms]),
+                                   ms[0].ref_train.n_steps, cfg, frame=cc.frame, jacobian=cc.jacobian,
+                                   progress=False, horizon=cc.horizon)
+            return c, res
+    else:
+        base = rc.series_parallel if stage == "series_parallel" else rc.parallel
+        cfg = dataclasses.replace(base, epochs=epochs, updates_per_epoch=1)
+
+        def train(ms, stacked):
+            p = Members([m.predictors[0] for m in ms], stacked)
+            data = _stack_data([m.data for m in ms]) if stacked else ms[0].data
+            return p, train_predictor(p, data, cfg, parallel=stage == "parallel", stage=stage, progress=False)
+
+    pop, res = train([build_member(parts, rc, s) for s in rc.seeds], True)
+    worst_w = worst_h = 0.0
+    for i, s in enumerate(rc.seeds):
+        one, r1 = train([build_member(parts, rc, s)], False)
+        for k, v in one.params.items():
+            worst_w = max(worst_w, _rel(pop.params[k][i].detach(), v.detach()))
+        h, h1 = torch.tensor(res.history[i]), torch.tensor(r1.history[0])
+        assert h.shape == h1.shape == (epochs,)
+        worst_h = max(worst_h, _rel(h, h1))
+        moved = [k for k, v in one.params.items() if v.requires_grad]
+        assert moved, "nothing was trained"
+    return worst_w, worst_h
+
+
+STAGES = ["series_parallel", "parallel", "controller"]
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_first_updates_of_a_member_are_the_single_runs(stage):
+    # the default recipe: Levenberg-Marquardt, then Adam, then Adam through the predictor
+    parts, rc = _setup()
+    w, h = _first_updates(parts, rc, stage)
+    assert w <= STEP_REL[torch.float64] and h <= STEP_REL[torch.float64], (w, h)
+
+
+VARIANTS = {
+    # the paper's rule: a plain SGD step after every pattern / control step (1 epoch: 80 updates)
+    "per-pattern-sgd": ("identification=paper", "controller.optimizer._target_=torch.optim.SGD",
+                        "controller.mode=per_pattern", "controller.lr=0.05"),
+    "trig-tanh": ("predictor.features=trig", "predictor.activation=tanh", "controller.model.activation=tanh"),
+    # the H-step loss through the plant's own Jacobian
+    "horizon-plant": ("controller.horizon=2", "jacobian=plant"),
+    # absolute-pose inputs, the literal frame, float32
+    "paper-inputs-float32": ("controller.model.inputs=paper", "controller.frame=literal", "dtype=float32"),
+    # other predictors: their populations are batched too
+    "gru": ("predictor=gru",),
+    "narx": ("predictor=narx",),
+}
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_first_updates_of_a_member_are_the_single_runs_for_other_variants(variant):
+    parts, rc = _setup(*VARIANTS[variant])
+    tol = STEP_REL[rc.torch_dtype]
+    stages = {"per-pattern-sgd": STAGES, "paper-inputs-float32": STAGES, "horizon-plant": ["controller"]}.get(
+        variant, ["series_parallel", "parallel"])
+    for stage in stages:
+        epochs, t = (1 if variant == "per-pattern-sgd" else 5), tol
+        if variant == "paper-inputs-float32" and stage == "series_parallel":
+            epochs, t = 1, LM_FLOAT32_FIRST_STEP_REL
+        w, h = _first_updates(parts, rc, stage, epochs=epochs)
+        assert w <= t and h <= t, (stage, w, h)
+
+
+def test_first_updates_with_two_threads_are_the_one_thread_single_runs():
+    # at the default data size (20 x 125 patterns) a population's stacked tensors are big
+    # enough for torch's intra-op threads; the members must still be the one-thread runs
+    parts, rc = _setup("excitation.n_sequences=20", "excitation.n_patterns=125", "excitation.batch=20000")
+    ms = [build_member(parts, rc, s) for s in rc.seeds]
+    cfg = dataclasses.replace(rc.series_parallel, epochs=2, updates_per_epoch=1)
+    pop = Members([m.predictors[0] for m in ms])
+    torch.set_num_threads(2)  # conftest's fixture puts it back to one
+    res = train_predictor(pop, _stack_data([m.data for m in ms]), cfg, parallel=False, stage="sp", progress=False)
+    torch.set_num_threads(1)
+    for i, s in enumerate(rc.seeds):
+        one = Members([build_member(parts, rc, s).predictors[0]])
+        r1 = train_predictor(one, ms[i].data, cfg, parallel=False, stage="sp", progress=False)
+        for k, v in one.params.items():
+            assert _rel(pop.params[k][i].detach(), v.detach()) <= STEP_REL[torch.float64], k
+        assert res.history[i] == pytest.approx(r1.history[0], rel=STEP_REL[torch.float64])
+
+
+def test_member_that_reaches_stop_at_mse_stops_alone():
+    # a threshold some members reach before others: each stops at its own epoch, with its
+    # single run's weights and numbers (the controllers train through predictors identified
+    # by the single runs, the same ones for the population and for each single run)
+    parts, rc = _setup("controller.epochs=8", population=3, seed=4)
+    trained = {}
+    for s in rc.seeds:
+        p = Members([build_member(parts, rc, s).predictors[0]])
+        data = build_member(parts, rc, s).data
+        train_predictor(p, data, rc.series_parallel, parallel=False, stage="sp", progress=False)
+        train_predictor(p, data, rc.parallel, parallel=True, stage="par", progress=False)
+        trained[s] = p.module.state_dict()
+    cc = rc.controller
+    cfg = dataclasses.replace(cc.stage, stop_at_mse=1.0)
+
+    def train(seeds, stacked):
+        ms = [build_member(parts, rc, s) for s in seeds]
+        for m, s in zip(ms, seeds):
+            m.predictors[0].load_state_dict(trained[s])
+        c, p = Members([m.controller for m in ms], stacked), Members([m.predictors[0] for m in ms], stacked)
+        stack = (lambda xs: torch.stack(xs)) if stacked else (lambda xs: xs[0])
+        return c, train_controller(c, p, parts.robot, stack([m.ref_train.q_ext for m in ms]),
+                                   stack([m.q0_train for m in ms]), ms[0].ref_train.n_steps, cfg,
+                                   progress=False, horizon=cc.horizon)
+
+    pop, res = train(rc.seeds, True)
+    epochs = []
+    for i, s in enumerate(rc.seeds):
+        one, r1 = train([s], False)
+        epochs.append(len(r1.history[0]))
+        assert len(res.history[i]) == len(r1.history[0]), (s, res.history[i], r1.history[0])
+        assert res.history[i] == pytest.approx(r1.history[0], rel=STEP_REL[torch.float64])
+        for k, v in one.params.items():
+            assert _rel(pop.params[k][i].detach(), v.detach()) <= STEP_REL[torch.float64], (s, k)
+    assert len(set(epochs)) > 1, epochs  # otherwise this test checks nothing new
+
+
+# ---------------------------------------------------------------- end to end: scripts/train.py population=3
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    def make(root):
+        over = ("experiment=smoke", "figures=false", "controller.epochs=6")
+        r = run_train(root / "pop", *over, "population=3", "seed=4")
+        assert r.returncode == 0, r.stderr[-3000:]
+        for s in (4, 5, 6):
+            r = run_train(root / f"single_{s}", *over, f"seed={s}")
+            assert r.returncode == 0, r.stderr[-3000:]
+
+    root = once_per_session(tmp_path_factory, "population_runs", make)
+    singles = {s: json.loads((root / f"single_{s}" / "metrics.json").read_text()) for s in (4, 5, 6)}
+    return root / "pop", json.loads((root / "pop" / "metrics.json").read_text()), singles
+
+
 def test_members_equal_single_runs(runs):
-    # batched over the member dimension, and still bit for bit the single runs
     _, m, singles = runs
-    assert m["population.mode"] == "batched"
+    assert m["status"] == "ok"
     assert m["population.size"] == 3
     assert m["population.seeds"] == [4, 5, 6]
     assert len(m["population.per_seed"]) == 3
     for row, s in zip(m["population.per_seed"], (4, 5, 6)):
-        assert row["seed"] == s
-        ref = _numeric(singles[s])
-        got = _numeric(row)
-        assert set(ref) == set(got)
-        for k, v in ref.items():
-            assert got[k] == v, k
-
-
-def test_two_threads_give_the_same_members(tmp_path):
-    # a population's stacked tensors are big enough for torch's intra-op threads (~1.5x
-    # with the default config; the default data sizes are used here so that they are:
-    # 2 members x 2500 patterns x 6 hidden units is above torch's grain); its reductions
-    # stay row-wise per member, so the members are still the one-thread single runs
-    cfg = ["experiment=smoke", "figures=false", "excitation.n_sequences=20", "excitation.n_patterns=125",
-           "excitation.batch=20000", "controller.epochs=4"]
-    r = run_train(tmp_path / "pop", *cfg, "population=2", "seed=7", "threads=2")
-    assert r.returncode == 0, r.stderr[-3000:]
-    m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
-    for row, s in zip(m["population.per_seed"], (7, 8)):
-        r = run_train(tmp_path / f"single_{s}", *cfg, f"seed={s}")
-        assert r.returncode == 0, r.stderr[-3000:]
-        single = json.loads((tmp_path / f"single_{s}" / "metrics.json").read_text())
-        assert _numeric(row) == _numeric(single)
+        assert row["seed"] == s and row["status"] == "ok"
+        assert _same_run(row, singles[s]) == [], s
+        # ... and not another seed's run
+        for other in {4, 5, 6} - {s}:
+            assert _same_run(row, singles[other]), (s, other)
 
 
 def test_summary_keys(runs):
     _, m, singles = runs
+    rows = m["population.per_seed"]
     track = [k for k in singles[4] if k.startswith("tracking.") and isinstance(singles[4][k], float)]
     assert track
     for k in track:
-        vals = [singles[s][k] for s in (4, 5, 6)]
-        assert m[f"population.{k}.mean"] == pytest.approx(sum(vals) / 3, rel=1e-9, abs=1e-12)
-        assert m[f"population.{k}.min"] == pytest.approx(min(vals), rel=1e-9, abs=1e-12)
-        assert m[f"population.{k}.max"] == pytest.approx(max(vals), rel=1e-9, abs=1e-12)
-        assert m[f"population.{k}.std"] >= 0
+        vals = np.array([r[k] for r in rows])  # the summary is of the members' own numbers
+        assert m[f"population.{k}.mean"] == pytest.approx(vals.mean(), rel=1e-12, abs=1e-15)
+        assert m[f"population.{k}.std"] == pytest.approx(vals.std(), rel=1e-9, abs=1e-15)
+        assert m[f"population.{k}.min"] == vals.min() and m[f"population.{k}.max"] == vals.max()
+        single = [singles[s][k] for s in (4, 5, 6)]
+        assert m[f"population.{k}.mean"] == pytest.approx(sum(single) / 3, rel=E2E_REL)
     # the top-level metrics are member 0's
-    assert m["tracking.mse"] == pytest.approx(singles[4]["tracking.mse"], rel=1e-9)
+    assert {k: m[k] for k in _numeric(rows[0])} == _numeric(rows[0])
 
 
 def test_outputs(runs):
@@ -82,102 +279,27 @@ def test_outputs(runs):
     assert models["seeds"] == [4, 5, 6]
     assert len(models["predictor"]) == len(models["controller"]) == 3
     assert all((pop / "members" / str(i) / "metrics.json").is_file() for i in range(3))
+    # the top-level files are member 0's
+    for name in ("predictor.pt", "controller.pt"):
+        a = torch.load(pop / name, weights_only=True)["state_dict"]
+        b = torch.load(pop / "members" / "0" / name, weights_only=True)["state_dict"]
+        assert all(torch.equal(a[k], b[k]) for k in b)
 
 
-def test_member_that_reaches_stop_at_mse_stops_alone(tmp_path):
-    # a threshold some members reach before others: each stops at its own epoch, with
-    # its single run's weights and numbers
-    over = ("experiment=smoke", "figures=false", "controller.epochs=8", "+controller.stop_at_mse=1.0")
-    r = run_train(tmp_path / "pop", *over, "population=3", "seed=4")
-    assert r.returncode == 0, r.stderr[-3000:]
-    m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
-    assert m["population.mode"] == "batched"
-    epochs = []
-    for row in m["population.per_seed"]:
-        d = tmp_path / f"s{row['seed']}"
-        r = run_train(d, *over, f"seed={row['seed']}")
-        assert r.returncode == 0, r.stderr[-3000:]
-        single = json.loads((d / "metrics.json").read_text())
-        assert _numeric(row) == _numeric(single)
-        epochs.append(row["controller.epochs"])
-    assert len(set(epochs)) > 1, epochs  # otherwise this test checks nothing new
-
-
-def test_sequential_fallback_for_other_predictors(tmp_path):
-    r = run_train(tmp_path / "pop", "experiment=smoke", "figures=false", "predictor=gru", "population=2")
-    assert r.returncode == 0, r.stderr[-3000:]
-    m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
-    assert m["population.mode"] == "sequential"
-    assert "predictor" in m["population.sequential_because"]
-    r = run_train(tmp_path / "one", "experiment=smoke", "figures=false", "predictor=gru", "seed=1")
-    assert r.returncode == 0, r.stderr[-3000:]
-    single = json.loads((tmp_path / "one" / "metrics.json").read_text())
-    assert _numeric(m["population.per_seed"][1]) == _numeric(single)
-
-
-def test_stacked_modules_compute_each_members_numbers():
-    from mobile_nn.models.elman import ModifiedElman
-    from mobile_nn.models.mlp import MLPController
-    from mobile_nn.models.stacked import StackedElman, StackedMLP, stackable
-    from mobile_nn.scaling import Scaling
-
-    sc = Scaling.from_design((-0.45, 1.45), ((-0.25, -1.25, -4.85), (1.75, 1.25, 2.05)), 0.1, 0.306)
-    gens = [torch.Generator().manual_seed(s) for s in range(4)]
-    preds = [ModifiedElman(sc, generator=g) for g in gens]
-    ctrls = [MLPController(sc, generator=g) for g in gens]
-    assert stackable(preds, ctrls) is None
-    sp, sc_ = StackedElman(preds), StackedMLP(ctrls)
-    g = torch.Generator().manual_seed(9)
-    u = torch.rand((4, 3, 7, 2), generator=g, dtype=torch.float64)
-    q = torch.rand((4, 3, 8, 3), generator=g, dtype=torch.float64)
-    pred, states = sp.record_states(u, q)
-    par, _ = sp.record_states(u, None, q0=q[..., 0, :], parallel=True)
-    z = torch.rand((4, 3, 7, 8), generator=g, dtype=torch.float64)
-    out = sc_(z)
-    for i in range(4):
-        p_i, s_i = preds[i].record_states(u[i], q[i])
-        assert torch.equal(pred[i], p_i)
-        assert all(torch.equal(a[i], b) for a, b in zip(states, s_i))
-        assert torch.equal(par[i], preds[i].record_states(u[i], None, q0=q[i, :, 0], parallel=True)[0])
-        assert torch.equal(out[i], ctrls[i](z[i]))
-    # unstacking hands every member its own weights back (alpha, beta stay the member's)
-    fresh = [ModifiedElman(sc, generator=torch.Generator().manual_seed(100 + i)) for i in range(4)]
-    sp.unstack_into(fresh)
-    for a, b in zip(fresh, preds):
-        assert all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters()))
-
-
-def test_unstackable_members_are_named():
-    from mobile_nn.models.elman import ModifiedElman
-    from mobile_nn.models.mlp import MLPController
-    from mobile_nn.models.stacked import stackable
-    from mobile_nn.scaling import Scaling
-
-    sc = Scaling.from_design((-0.45, 1.45), ((-0.25, -1.25, -4.85), (1.75, 1.25, 2.05)), 0.1, 0.306)
-    preds = [ModifiedElman(sc, hidden=6), ModifiedElman(sc, hidden=7)]
-    ctrls = [MLPController(sc), MLPController(sc)]
-    assert "differ" in stackable(preds, ctrls)
-
-
-@pytest.mark.parametrize("extra", [
-    # the stacked eager free run and the autograd loss instead of the scripted, written-out ones
-    ("predictor.features=trig", "predictor.activation=tanh", "controller.model.activation=tanh"),
-    # the H-step loss through the plant's own Jacobian
-    ("controller.horizon=2", "jacobian=plant"),
-    # the eager closed loop (absolute-pose inputs), the literal frame, float32
-    ("controller.model.inputs=paper", "controller.frame=literal", "dtype=float32"),
-], ids=["trig-tanh", "horizon-plant", "paper-inputs-float32"])
-def test_batched_paths_for_other_variants(tmp_path, extra):
-    over = ("experiment=smoke", "figures=false", *extra)
-    r = run_train(tmp_path / "pop", *over, "population=2", "seed=7")
-    assert r.returncode == 0, r.stderr[-3000:]
-    m = json.loads((tmp_path / "pop" / "metrics.json").read_text())
-    assert m["population.mode"] == "batched"
-    for row in m["population.per_seed"]:
-        d = tmp_path / f"s{row['seed']}"
-        r = run_train(d, *over, f"seed={row['seed']}")
-        assert r.returncode == 0, r.stderr[-3000:]
-        assert _numeric(row) == _numeric(json.loads((d / "metrics.json").read_text()))
+def test_untrained_members_are_the_single_runs_bit_for_bit(tmp_path):
+    # with every stage at 0 epochs (and the run's own draw as the only start) the saved models
+    # are the initial ones: the population's members must hold exactly the single runs' weights
+    zero = ("identification.series_parallel.epochs=0", "identification.parallel.epochs=0", "controller.epochs=0",
+            "identification.restarts=1")
+    train_main(_compose(*zero, "population=2", "seed=7"), tmp_path / "pop")
+    for i, s in enumerate((7, 8)):
+        train_main(_compose(*zero, f"seed={s}"), tmp_path / f"s{s}")
+        for name in ("predictor.pt", "controller.pt"):
+            a = torch.load(tmp_path / "pop" / "members" / str(i) / name, weights_only=True)
+            b = torch.load(tmp_path / f"s{s}" / name, weights_only=True)
+            assert a["metadata"] == b["metadata"]
+            assert a["state_dict"].keys() == b["state_dict"].keys()
+            assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in b["state_dict"]), (s, name)
 
 
 def test_tensorboard_has_member0_curves_population_spread_and_hparams(runs):
