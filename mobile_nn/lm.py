@@ -17,7 +17,7 @@ from typing import Callable
 import torch
 from torch.func import functional_call, jacfwd, jacrev, vmap
 
-from .members import Members, _Apply
+from .members import Members, Apply
 
 __all__ = ["LevenbergMarquardt"]
 
@@ -88,7 +88,7 @@ class LevenbergMarquardt:
             shape = (members.n,) if members.stacked else ()
             self.lam = torch.full(shape, self.damping, dtype=members.params[names[0]].dtype)
         lr, (lo, hi) = self.param_groups[0]["lr"], self.bounds
-        wrapper = _Apply([members.module])
+        wrapper = Apply([members.module])
 
         def update(theta: dict, lam: torch.Tensor, *a):
             consts = {"m.0." + k: v for k, v in theta.items() if k not in names}

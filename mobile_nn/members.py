@@ -16,10 +16,10 @@ import torch
 from torch import nn
 from torch.func import functional_call, stack_module_state, vmap
 
-__all__ = ["Members", "call"]
+__all__ = ["Members", "call", "Apply"]
 
 
-class _Apply(nn.Module):
+class Apply(nn.Module):
     """Holds the template modules, so that :func:`functional_call` can swap any of their
     tensors for a member's while an arbitrary function of them runs (``forward`` alone
     would not do: the trainers call ``step``, ``features`` and ``initial_state`` too)."""
@@ -121,7 +121,7 @@ def call(fn: Callable, members: Sequence[Members], *args, in_dims: Sequence[int 
         return fn(*[m.module for m in members], *args)
     if isinstance(in_dims, int) or in_dims is None:
         in_dims = (in_dims,) * len(args)
-    wrapper = _Apply([m.module for m in members])
+    wrapper = Apply([m.module for m in members])
     names = [f"m.{i}." for i in range(len(members))]
 
     def pure(states, *a):
