@@ -16,7 +16,7 @@ METRIC_KEYS = [
     "tracking.heading_rmse", "tracking.control_effort", "tracking.control_smoothness", "timing_s.total",
 ]
 FIGURES = ["fig05_excitation", "fig06_predictor_series_parallel", "fig07_mse", "fig08_predictor_parallel",
-           "fig09_tracking", "fig10_controls", "fig11_errors"]
+           "fig08_predictor_parallel_heldout", "fig09_tracking", "fig10_controls", "fig11_errors"]
 
 
 def _wrap(a):
@@ -93,8 +93,12 @@ def test_tracking_mse_recomputed_from_rollout(rollout, smoke_metrics):
     assert (du ** 2).sum(-1).mean() == pytest.approx(smoke_metrics["tracking.control_smoothness"], rel=1e-10)
 
 
-@pytest.mark.parametrize("name, kind, n_inputs", [("predictor.pt", "elman", 5), ("controller.pt", "mlp", 8)])
-def test_checkpoints_load_weights_only(smoke_run, name, kind, n_inputs):
+@pytest.mark.parametrize("name, kind", [("predictor.pt", "elman"), ("controller.pt", "mlp")])
+def test_checkpoints_load_weights_only(smoke_run, run_cfg, name, kind):
+    from mobile_nn.models.elman import FEATURES
+
+    # [VR, VL] and the pose features (pose: x, y, theta; trig: x, y, cos, sin); the controller's 8
+    n_inputs = 2 + FEATURES[run_cfg.predictor.features] if kind == "elman" else 8
     payload = torch.load(smoke_run / name, map_location="cpu", weights_only=True)
     assert isinstance(payload, dict)
     assert "state_dict" in payload and "metadata" in payload
@@ -116,7 +120,8 @@ def test_checkpoints_rebuild_the_models(smoke_run, rollout):
     sc = Scaling(**cp["metadata"]["scaling"])
     ctrl = MLPController(sc, hidden=cp["metadata"]["hidden"], inputs=cp["metadata"]["inputs"])
     load_into(ctrl, cp)
-    pred = ModifiedElman(Scaling(**pp["metadata"]["scaling"]), hidden=pp["metadata"]["hidden"])
+    pred = ModifiedElman(Scaling(**pp["metadata"]["scaling"]), hidden=pp["metadata"]["hidden"],
+                         features=pp["metadata"]["features"])
     load_into(pred, pp)
     robot = Unicycle(L=float(rollout["L"]), Ts=float(rollout["Ts"]))
     N = rollout["u"].shape[0]
