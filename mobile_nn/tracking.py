@@ -107,6 +107,7 @@ class NeuralTracker(TrackingController):
         return self.policy.state if self.adapt else None
 
     def act(self, k, q, ref):
+        self.policy.q_ref = ref.q_ext  # the step API samples a longer reference as time goes on
         with torch.no_grad():
             return self.policy(k, q)
 
@@ -114,7 +115,7 @@ class NeuralTracker(TrackingController):
         if not self.adapt:
             return
         t = time.perf_counter()
-        qe = ref.q_ext
+        qe = self.policy.q_ref = ref.q_ext
         q_k, u_prev, state = self.policy.last
         # the step again, with autograd, through the frozen predictor from the state it saw
         q_m, _ = self.predictor.step(self.policy.command(k, q_k, u_prev), q_k, state)
