@@ -217,7 +217,8 @@ def diverged(tmp_path_factory) -> dict:
     cases = {"controller": [f"controller.{sgd}", "controller.lr=1e9"],
              "series_parallel": [f"identification.series_parallel.{sgd}",
                                  "~identification.series_parallel.optimizer.damping",  # an LM argument
-                                 "identification.series_parallel.lr=1e6"]}
+                                 "identification.series_parallel.lr=1e6",
+                                 "identification.restarts=1"]}  # no multi-start pre-stage: this is the first
     procs = _run_all([_cmd(TRAIN, *RUN, *ov, f"hydra.run.dir={root / s}") for s, ov in cases.items()])
     return {s: (p, root / s) for s, p in zip(cases, procs)}
 
@@ -625,7 +626,8 @@ def test_a_checkpoint_of_other_layer_sizes_is_refused_naming_the_tensors(hidden8
         theirs = payload["state_dict"][name]
         if tuple(theirs.shape) != tuple(tensor.shape):  # every mismatching tensor, both shapes
             assert f"{name} has shape {tuple(theirs.shape)} in the file but {tuple(tensor.shape)}" in msg, msg
-    assert "VH has shape (8, 5)" in msg and "(6, 5)" in msg
+    n_in = model.n_inputs  # [VR, VL] and the pose features of the configured kind
+    assert f"VH has shape (8, {n_in})" in msg and f"(6, {n_in})" in msg
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # nothing was loaded
 
 
