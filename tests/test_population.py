@@ -4,13 +4,16 @@ member the single run with its seed.
 Member i starts from the very data and initial weights of the single run with seed
 ``seed + i`` (checked bit for bit). Its updates are the single run's up to rounding: vmap
 batches the members' matrix products, which round differently in the last bits. Over the
-first updates of every stage that stays within 1e-9 relative (float64; checked in process
-for the default recipe and the variants that take other code paths). Over a whole run the
-training amplifies it: once the Levenberg-Marquardt damping is small a last-bit difference
-grows ~10x per step, so after a smoke run a member's metrics were seen up to 1.3e-3
-relative from its single run's (seed 8; ~1e-6 for seeds 4-6). The end-to-end comparisons
-therefore allow 1e-2 relative, which still tells every seed from the others (they differ
-by O(1)), and compare integers exactly.
+first updates of every stage that stays within 1e-9 relative in float64 (seen: <= 7.5e-12),
+checked in process for the default recipe and for the variants that take other code paths.
+Over a whole run the training can amplify it: Levenberg-Marquardt with a small damping
+on a flat stretch of the loss magnifies a last-bit difference ~10x per step (an earlier
+default recipe, pose inputs and no multi-start, ended a smoke run with a member 1.3e-3
+relative from its single run on seed 8). With the current default the members of a whole
+smoke run agree with their single runs to <= 1.1e-11 (seeds 4-8), and the end-to-end
+comparisons allow 1e-6: far above rounding, far below any difference between seeds
+(O(1)); integers are compared exactly. Past 1e-6, either the batching is wrong or the
+recipe has become that sensitive, and either is worth knowing.
 """
 import dataclasses
 import json
@@ -20,7 +23,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from _util import REPO, once_per_session, run_train
+from _util import REPO, once_per_session
 from mobile_nn.app import build_parts, run_config, train_main, validate
 from mobile_nn.control import train_controller
 from mobile_nn.identification import train_predictor
@@ -28,10 +31,11 @@ from mobile_nn.members import Members
 from mobile_nn.pipeline import build_member
 from mobile_nn.signals import ExcitationData
 
-E2E_REL = 1e-2  # a whole run, see the module docstring
+E2E_REL = 1e-6  # a whole run, see the module docstring
 STEP_REL = {torch.float64: 1e-9, torch.float32: 1e-5}  # the first updates (float32: ~100 eps of 1.2e-7)
 # Levenberg-Marquardt in float32 solves J^T J in float32, whose condition number magnifies a
-# last-bit difference in J: 1.8e-4 relative after its first step (seen), 1e-2 after five
+# last-bit difference in J (seen: 1.8e-4 relative after the first step with pose inputs, 0
+# with the default cos/sin ones; 6e-4 after five steps): its first step only, to 1e-3
 LM_FLOAT32_FIRST_STEP_REL = 1e-3
 
 
@@ -225,16 +229,16 @@ def test_member_that_reaches_stop_at_mse_stops_alone():
     assert len(set(epochs)) > 1, epochs  # otherwise this test checks nothing new
 
 
-# ---------------------------------------------------------------- end to end: scripts/train.py population=3
+# ---------------------------------------------------------------- end to end: a whole run with population=3
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
+    """A population of 3 and the single runs of its seeds (in process: train_main on the
+    composed config, as scripts/train.py calls it)."""
     def make(root):
-        over = ("experiment=smoke", "figures=false", "controller.epochs=6")
-        r = run_train(root / "pop", *over, "population=3", "seed=4")
-        assert r.returncode == 0, r.stderr[-3000:]
+        over = ("controller.epochs=6",)
+        train_main(_compose(*over, "population=3", "seed=4"), root / "pop")
         for s in (4, 5, 6):
-            r = run_train(root / f"single_{s}", *over, f"seed={s}")
-            assert r.returncode == 0, r.stderr[-3000:]
+            train_main(_compose(*over, f"seed={s}"), root / f"single_{s}")
 
     root = once_per_session(tmp_path_factory, "population_runs", make)
     singles = {s: json.loads((root / f"single_{s}" / "metrics.json").read_text()) for s in (4, 5, 6)}
