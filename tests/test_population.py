@@ -34,8 +34,9 @@ from mobile_nn.signals import ExcitationData
 E2E_REL = 1e-6  # a whole run, see the module docstring
 STEP_REL = {torch.float64: 1e-9, torch.float32: 1e-5}  # the first updates (float32: ~100 eps of 1.2e-7)
 # Levenberg-Marquardt in float32 solves J^T J in float32, whose condition number magnifies a
-# last-bit difference in J (seen: 1.8e-4 relative after the first step with pose inputs, 0
-# with the default cos/sin ones; 6e-4 after five steps): its first step only, to 1e-3
+# last-bit difference in J: compared over its first accepted step only (two epochs: in
+# float32 the first step from these seeds' initial weights is refused), to 1e-3 (seen:
+# 5e-5 after that step, 1e-3 after five)
 LM_FLOAT32_FIRST_STEP_REL = 1e-3
 
 
@@ -97,10 +98,11 @@ def _rel(a, b):
 def _first_updates(parts, rc, stage: str, epochs: int = 5):
     """Train ``stage`` for ``epochs`` epochs of one update each from the initial weights, as a
     population and as each member's single run; the worst relative difference of the
-    trained parameters and of the recorded MSEs."""
+    trained parameters and of the recorded MSEs. (keep_best off: restoring the best epoch
+    could hand back the initial weights, and the comparison would check nothing.)"""
     if stage == "controller":
         cc = rc.controller
-        cfg = dataclasses.replace(cc.stage, epochs=epochs, updates_per_epoch=1, stop_at_mse=None)
+        cfg = dataclasses.replace(cc.stage, epochs=epochs, updates_per_epoch=1, stop_at_mse=None, keep_best=False)
 
         def train(ms, stacked):
             c = Members([m.controller for m in ms], stacked)
@@ -113,7 +115,7 @@ def _first_updates(parts, rc, stage: str, epochs: int = 5):
             return c, res
     else:
         base = rc.series_parallel if stage == "series_parallel" else rc.parallel
-        cfg = dataclasses.replace(base, epochs=epochs, updates_per_epoch=1)
+        cfg = dataclasses.replace(base, epochs=epochs, updates_per_epoch=1, keep_best=False)
 
         def train(ms, stacked):
             p = Members([m.predictors[0] for m in ms], stacked)
@@ -123,14 +125,15 @@ def _first_updates(parts, rc, stage: str, epochs: int = 5):
     pop, res = train([build_member(parts, rc, s) for s in rc.seeds], True)
     worst_w = worst_h = 0.0
     for i, s in enumerate(rc.seeds):
+        start = Members([build_member(parts, rc, s).controller if stage == "controller"
+                         else build_member(parts, rc, s).predictors[0]]).state_dict()
         one, r1 = train([build_member(parts, rc, s)], False)
+        assert any(not torch.equal(v, start[k]) for k, v in one.state_dict().items()), "nothing was trained"
         for k, v in one.params.items():
             worst_w = max(worst_w, _rel(pop.params[k][i].detach(), v.detach()))
         h, h1 = torch.tensor(res.history[i]), torch.tensor(r1.history[0])
         assert h.shape == h1.shape == (epochs,)
         worst_h = max(worst_h, _rel(h, h1))
-        moved = [k for k, v in one.params.items() if v.requires_grad]
-        assert moved, "nothing was trained"
     return worst_w, worst_h
 
 
@@ -149,7 +152,8 @@ VARIANTS = {
     # the paper's rule: a plain SGD step after every pattern / control step (1 epoch: 80 updates)
     "per-pattern-sgd": ("identification=paper", "controller.optimizer._target_=torch.optim.SGD",
                         "controller.mode=per_pattern", "controller.lr=0.05"),
-    "trig-tanh": ("predictor.features=trig", "predictor.activation=tanh", "controller.model.activation=tanh"),
+    # the paper's pose inputs (the default is cos/sin of the heading) and other activations
+    "pose-tanh": ("predictor.features=pose", "predictor.activation=tanh", "controller.model.activation=tanh"),
     # the H-step loss through the plant's own Jacobian
     "horizon-plant": ("controller.horizon=2", "jacobian=plant"),
     # absolute-pose inputs, the literal frame, float32
@@ -169,7 +173,7 @@ def test_first_updates_of_a_member_are_the_single_runs_for_other_variants(varian
     for stage in stages:
         epochs, t = (1 if variant == "per-pattern-sgd" else 5), tol
         if variant == "paper-inputs-float32" and stage == "series_parallel":
-            epochs, t = 1, LM_FLOAT32_FIRST_STEP_REL
+            epochs, t = 2, LM_FLOAT32_FIRST_STEP_REL
         w, h = _first_updates(parts, rc, stage, epochs=epochs)
         assert w <= t and h <= t, (stage, w, h)
 
@@ -179,7 +183,7 @@ def test_first_updates_with_two_threads_are_the_one_thread_single_runs():
     # enough for torch's intra-op threads; the members must still be the one-thread runs
     parts, rc = _setup("excitation.n_sequences=20", "excitation.n_patterns=125", "excitation.batch=20000")
     ms = [build_member(parts, rc, s) for s in rc.seeds]
-    cfg = dataclasses.replace(rc.series_parallel, epochs=2, updates_per_epoch=1)
+    cfg = dataclasses.replace(rc.series_parallel, epochs=2, updates_per_epoch=1, keep_best=False)
     pop = Members([m.predictors[0] for m in ms])
     torch.set_num_threads(2)  # conftest's fixture puts it back to one
     res = train_predictor(pop, _stack_data([m.data for m in ms]), cfg, parallel=False, stage="sp", progress=False)
