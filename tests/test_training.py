@@ -168,6 +168,30 @@ def test_plant_jacobian_controller_tracks_lemniscate(robot, scaling):
     assert elapsed < 60, elapsed
 
 
+@pytest.mark.parametrize("robots", [(), (3,)])
+def test_rollout_records_what_the_controller_and_the_predictor_saw(robot, scaling, trained_predictor, robots):
+    ref = Lemniscate().reference(15, 0.1, lookahead=8)
+    q0 = _q0() + 0.05 * torch.randn(robots + (3,), generator=_gen(2), dtype=F64)
+    ctrl = MLPController(scaling, generator=_gen(1))
+    with torch.no_grad():
+        ro = rollout(ctrl, robot, ref.q_ext, q0, ref.n_steps, predictor=trained_predictor)
+        plain = rollout(ctrl, robot, ref.q_ext, q0, ref.n_steps)
+        # the predictor beside the robot runs series-parallel on the visited poses
+        q_m, (q_in, *states) = trained_predictor.record_states(ro.u, ro.q)
+    assert ro.q.shape == robots + (16, 3) and ro.u.shape == ro.u_prev.shape == robots + (15, 2)
+    assert torch.equal(ro.q, plain.q) and torch.equal(ro.u, plain.u)  # it only watches
+    assert plain.q_m is None and plain.states == ()
+    assert torch.equal(ro.q[..., 0, :], q0)
+    assert torch.equal(ro.u_prev[..., 0, :], torch.zeros_like(ro.u[..., 0, :]))  # at rest before k = 0
+    assert torch.equal(ro.u_prev[..., 1:, :], ro.u[..., :-1, :])
+    assert torch.allclose(ro.q[..., 1:, :], robot.rollout(q0, ro.u)[..., 1:, :], rtol=0, atol=1e-12)
+    assert torch.allclose(ro.q_m, q_m, rtol=0, atol=1e-12)
+    assert len(ro.states) == len(states) == 2
+    assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(ro.states, states))
+    # autograd records it or not as the caller's context says
+    assert rollout(ctrl, robot, ref.q_ext, q0, 3).u.requires_grad
+
+
 @pytest.mark.parametrize("robots", [(4,), (), (2, 3)])
 def test_a_batch_of_start_poses_trains_and_monitors_the_first_robot(robot, scaling, trained_predictor, robots):
     # every robot's steps enter the loss; the monitored MSE is the closed-loop tracking MSE
