@@ -8,10 +8,17 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 BENCH = ["time_to_target", "rollout_throughput", "population_scaling"]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from _common import NUMPY_REF  # noqa: E402  (where the benchmarks look for the NumPy reference)
+
+#: benchmarks whose baseline is the NumPy reference, which lives outside this repository
+NEEDS_REF = {"time_to_target"}
 
 
 @pytest.mark.parametrize("name", BENCH)
 def test_benchmark_smoke(name, tmp_path):
+    if name in NEEDS_REF and not NUMPY_REF.is_file():
+        pytest.skip(f"{name} times the NumPy reference, absent here ({NUMPY_REF}; set MOBILE_NN_NUMPY_REF)")
     out = tmp_path / f"{name}.json"
     r = subprocess.run([sys.executable, str(REPO / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out)],
                        cwd=REPO, capture_output=True, text=True, timeout=600)
