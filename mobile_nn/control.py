@@ -186,8 +186,9 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
 
     ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss.
     The monitored MSE of an epoch is the closed-loop tracking MSE of the first robot;
-    ``keep_best`` keeps each member's best epoch, and ``cfg.stop_at_mse`` ends the stage
-    once every member has reached it. ``res.model_history`` holds eq. 32's MSE.
+    ``keep_best`` keeps each member's best epoch, and a member whose monitored MSE reaches
+    ``cfg.stop_at_mse`` trains no further (as its single run stops there); the stage ends
+    when every member has. ``res.model_history`` holds eq. 32's MSE.
 
     Args:
         controller: the controller, or a population of them (trained in place).
@@ -223,11 +224,21 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     res = StageResult(controller.n)
     start = checkpoint.restore(controller, opt, res) if checkpoint is not None else 0
 
-    def reached(mse: list[float]) -> bool:
-        hit = cfg.stop_at_mse is not None and all(v <= cfg.stop_at_mse for v in mse)
-        if hit and res.target_reached_unix is None:
+    # a member at the target trains no further, as its single run would stop there
+    stopped = [len(h) < start for h in res.history]
+
+    def reach(mse: list[float]) -> list[bool]:
+        """Mark the active members at the target; True for those that reach it now."""
+        now = [not s and cfg.stop_at_mse is not None and v <= cfg.stop_at_mse for s, v in zip(stopped, mse)]
+        stopped[:] = [s or n for s, n in zip(stopped, now)]
+        if all(stopped) and res.target_reached_unix is None:
             res.target_reached_unix = time.time()  # wall clock, for benchmarks/time_to_target.py
-        return hit
+        return now
+
+    def keep_stopped(frozen: dict | None, before: list[bool]) -> None:
+        """Put back the weights of the members that had stopped before these updates."""
+        if frozen is not None:
+            controller.load_state_dict(controller.take(frozen, torch.tensor([not b for b in before])))
 
     def predict(p, u, q, st):
         return (plant.step(q, u), st) if p is None else p.step(u, q, st)
@@ -257,38 +268,56 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             with torch.no_grad():
                 q, u_prev, states, mse = run(epoch_rollout, q_ref, q0)
             mse = controller.per_member(mse)
-            res.record(mse, ep, controller, cfg.keep_best, stage)
-            if reached(mse):  # the weights that scored it, before this epoch's updates
-                for h in res.model_history:
+            active = [not s for s in stopped]
+            res.record(mse, ep, controller, cfg.keep_best, stage, active=active)
+            now = reach(mse)
+            for h, n in zip(res.model_history, now):
+                if n:  # the weights that scored it, before this epoch's updates
                     h.append(float("nan"))
+            grow = [a and not n for a, n in zip(active, now)]  # who trained this epoch
+            if all(stopped):
                 break
+            before = list(stopped)
+            frozen = controller.state_dict() if any(before) else None
             chunks = torch.arange(n_steps).tensor_split(cfg.updates_per_epoch)
             model_sq = 0.0
             for idx in chunks:
                 # r_ext[..., j, :] = q_r(k + j) for the chunk's steps k, j = 0..H+1
                 r_ext = torch.stack([q_ref[..., idx + j, :] for j in range(horizon + 2)], -2)
                 st = tuple(s[..., idx, :] for s in states)
-                opt.zero_grad(set_to_none=True)
-                loss, msq = run(chunk_loss, q[..., idx, :], u_prev[..., idx, :], st, r_ext)
-                loss.sum().backward()  # members share no weights: each gets its own gradient
-                check_finite(loss, params, stage, ep)
-                opt.step()
-                model_sq = model_sq + msq * len(idx)
+                first = []  # the one-step model error at the chunk's weights before the step
+
+                def closure():
+                    opt.zero_grad(set_to_none=True)
+                    loss, msq = run(chunk_loss, q[..., idx, :], u_prev[..., idx, :], st, r_ext)
+                    loss.sum().backward()  # members share no weights: each gets its own gradient
+                    check_finite(loss, params, stage, ep)
+                    first.append(msq)
+                    return loss
+                opt.step(closure)  # a closure, so torch.optim.LBFGS works here too
+                model_sq = model_sq + first[0] * len(idx)
+            keep_stopped(frozen, before)
             model_mse = controller.per_member(model_sq / n_steps)
         else:
+            before = list(stopped)
+            frozen = controller.state_dict() if any(before) else None
             mse, model_mse = _online_epoch(run, plant, q_ref, q0, n_steps, opt, frame, params, stage, ep)
+            keep_stopped(frozen, before)
             mse, model_mse = controller.per_member(mse), controller.per_member(model_mse)
-            res.record(mse, ep, controller, cfg.keep_best, stage)
-            reached(mse)  # timestamp the first epoch at the target before logging and checkpoints
-        for h, v in zip(res.model_history, model_mse):
-            h.append(v)
+            active = [not s for s in before]
+            res.record(mse, ep, controller, cfg.keep_best, stage, active=active)
+            reach(mse)  # each member stops after its first epoch at the target, updates included
+            grow = active
+        for h, v, g in zip(res.model_history, model_mse, grow):
+            if g:
+                h.append(v)
         if log is not None:
             log("controller/tracking_mse", mse, ep)
             log("controller/model_mse", model_mse, ep)
         bar.set_postfix(mse=f"{min(mse):.2e}", refresh=False)
         if checkpoint is not None:
             checkpoint.after_epoch(ep, controller, opt, res)
-        if reached(mse):
+        if all(stopped):
             break
     bar.close()
     if cfg.keep_best and res.best_state is not None:

@@ -118,18 +118,25 @@ class StageResult:
         self.best_epoch = self.best_epoch or [-1] * self.n
         self.best_mse = self.best_mse or [math.inf] * self.n
 
-    def record(self, mse: list[float], epoch: int, members: Members, keep: bool, stage: str) -> None:
+    def record(self, mse: list[float], epoch: int, members: Members, keep: bool, stage: str,
+               active: list[bool] | None = None) -> None:
         """Log one epoch's MSE per member, measured for the weights ``members`` hold right
-        now (so a snapshot taken here is of exactly the weights that scored it)."""
+        now (so a snapshot taken here is of exactly the weights that scored it); members
+        not ``active`` (stopped early) are left as they are."""
+        active = active or [True] * self.n
+        mse = [v if a else math.inf for v, a in zip(mse, active)]
         for i, v in enumerate(mse):
+            if not active[i]:
+                continue
             who = f" (member {i})" if self.n > 1 else ""
             if not math.isfinite(v):
                 raise Diverged(stage, epoch, f"MSE became {v}{who}")
             if v > DIVERGED_ABOVE:
                 raise Diverged(stage, epoch, f"MSE {v:.3g} exceeded {DIVERGED_ABOVE:g} (m^2 + rad^2){who}")
-        better = [v < b for v, b in zip(mse, self.best_mse)]
+        better = [a and v < b for v, b, a in zip(mse, self.best_mse, active)]
         for i, v in enumerate(mse):
-            self.history[i].append(v)
+            if active[i]:
+                self.history[i].append(v)
             if better[i]:
                 self.best_mse[i], self.best_epoch[i] = v, epoch
         if keep and any(better):

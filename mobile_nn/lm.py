@@ -47,8 +47,15 @@ class LevenbergMarquardt:
                         ("damping_min", damping_min), ("damping_max", damping_max)):
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-        if not (decrease < 1.0 < increase and damping_min <= damping <= damping_max):
-            raise ValueError("needs decrease < 1 < increase and damping_min <= damping <= damping_max")
+        if not decrease < 1.0:
+            raise ValueError(f"decrease must be < 1, got {decrease!r}")
+        if not increase > 1.0:
+            raise ValueError(f"increase must be > 1, got {increase!r}")
+        if not damping_min <= damping_max:
+            raise ValueError(f"damping_min must be <= damping_max, got {damping_min!r} > {damping_max!r}")
+        if not damping_min <= damping <= damping_max:
+            raise ValueError(f"damping must lie in [damping_min, damping_max] = [{damping_min!r}, {damping_max!r}], "
+                             f"got {damping!r}")
         self.params = list(params)
         self.param_groups = [{"lr": float(lr)}]  # the trainers' schedules set lr here, as for torch.optim
         self.damping, self.increase, self.decrease = float(damping), float(increase), float(decrease)

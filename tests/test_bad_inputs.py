@@ -90,7 +90,6 @@ ROWS = [
     ("train", "controller.optimizer._target_=mobile_nn.lm.LevenbergMarquardt", "controller.optimizer", CLI),
     ("train", "identification.series_parallel.mode=per_pattern", "identification.series_parallel.optimizer",
      CLI),  # the default Levenberg-Marquardt takes whole-batch steps
-    ("train", "controller.optimizer._target_=torch.optim.LBFGS", "controller.optimizer", False),  # needs a closure
     ("train", "controller.mode=foo", "controller.mode", False),
     ("train", "identification.parallel.mode=foo", "identification.parallel.mode", False),
     ("train", "identification.parallel.schedule=foo", "identification.parallel.schedule", False),
