@@ -5,7 +5,6 @@ import math
 from typing import Sequence
 
 import torch
-from torch import nn
 
 from ..scaling import Scaling
 from .base import Predictor, State, get_activation, register_scaling, uniform_
