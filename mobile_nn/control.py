@@ -163,6 +163,12 @@ def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> 
     return -(e.detach() * q_m).sum(-1) + (0.5 * (e ** 2).sum(-1)).detach()
 
 
+def _predict(predictor, plant, u, q, state):
+    """The model's q_m(k+1) and next state: the frozen predictor's, or (``predictor`` None,
+    the ``jacobian=plant`` ablation) the differentiable plant's."""
+    return (plant.step(q, u), state) if predictor is None else predictor.step(u, q, state)
+
+
 def _first_robot(x: torch.Tensor, core: int) -> torch.Tensor:
     """The first robot of a batch of robots (x has ``core`` trailing dims per robot)."""
     return x if x.dim() == core else x.reshape((-1,) + tuple(x.shape[x.dim() - core:]))[0]
@@ -240,9 +246,6 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         if frozen is not None:
             controller.load_state_dict(controller.take(frozen, torch.tensor([not b for b in before])))
 
-    def predict(p, u, q, st):
-        return (plant.step(q, u), st) if p is None else p.step(u, q, st)
-
     def epoch_rollout(c, p, q_ref, q0):
         ro = rollout(c, plant, q_ref, q0, n_steps, predictor=p)
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
@@ -253,7 +256,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         loss, q_first = 0.0, None
         for j in range(horizon):
             u = c(c.features(q_m, r_ext[..., j + 1, :], r_ext[..., j + 2, :], up))
-            q_m, st = predict(p, u, q_m, st)
+            q_m, st = _predict(p, plant, u, q_m, st)
             loss = loss + model_loss(r_ext[..., j + 1, :], q_m, frame).mean()
             q_first = q_m if q_first is None else q_first
             up = u
@@ -332,10 +335,7 @@ def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep):
 
     def step(c, p, q, st, up, r1, r2):
         u = c(c.features(q, r1, r2, up))
-        if p is None:
-            q_m = plant.step(q, u)
-        else:
-            q_m, st = p.step(u, q, st)
+        q_m, st = _predict(p, plant, u, q, st)
         loss = model_loss(r1, q_m, frame).mean()
         with torch.no_grad():
             q_next = plant.step(q, u)

@@ -48,8 +48,7 @@ def scaled_error(predictor, q_true: torch.Tensor, q_pred: torch.Tensor) -> torch
 
 def _loss(predictor, u, q_in, state, q_t) -> torch.Tensor:
     """Eq. 14 in network units, mean over the patterns."""
-    q_hat, _ = predictor.step(u, q_in, state)
-    return 0.5 * (scaled_error(predictor, q_t, q_hat) ** 2).sum(-1).mean()
+    return 0.5 * (_residual(predictor, u, q_in, *state, q_t) ** 2).sum(-1).mean()
 
 
 def _residual(predictor, u, q_in, *state_and_target) -> torch.Tensor:

@@ -104,9 +104,6 @@ class LevenbergMarquardt:
                 states = {**{"m.0." + k: v for k, v in p.items()}, **consts}
                 return functional_call(wrapper, states, (residual, *sample), strict=False)
 
-            def loss(p: dict) -> torch.Tensor:
-                return 0.5 * (r(p, *a) ** 2).sum(-1).mean()
-
             p0 = {k: theta[k] for k in names}
             r0 = r(p0, *a)  # (N, k)
             f0 = 0.5 * (r0 ** 2).sum(-1).mean()
@@ -125,7 +122,7 @@ class LevenbergMarquardt:
                 n = p0[k].numel()
                 new[k] = p0[k] + lr * delta[o:o + n].reshape(p0[k].shape)
                 o += n
-            f1 = loss(new)
+            f1 = 0.5 * (r(new, *a) ** 2).sum(-1).mean()
             ok = f1 < f0  # a NaN trial is never accepted
             out = {k: torch.where(ok, new[k], p0[k]) for k in names}
             lam = torch.where(ok, lam * self.decrease, lam * self.increase).clamp(lo, hi)
