@@ -14,11 +14,11 @@ from __future__ import annotations
 import math
 import numbers
 import time
-from typing import Any
 
 import numpy as np
 import torch
 
+from .checks import number
 from .errors import ConfigError
 from .evaluation import run_episode
 from .metrics import tracking_metrics
@@ -32,22 +32,6 @@ __all__ = ["Kanayama", "NMPC", "KANAYAMA_TARGETS", "NMPC_SOLVERS", "NMPC_HESSIAN
 KANAYAMA_TARGETS = ("current", "next")
 NMPC_SOLVERS = ("sqp_qrqp", "sqp_qpoases", "sqp_osqp", "ipopt")
 NMPC_HESSIANS = ("exact", "gauss-newton")
-
-
-def _finite(name: str, value: Any, *, minimum: float | None = None, strict: bool = False,
-            allow_none: bool = False) -> float | None:
-    """A finite float (optionally >= / > ``minimum``); else ConfigError naming ``name``."""
-    if value is None and allow_none:
-        return None
-    ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
-          and math.isfinite(value))
-    if ok and minimum is not None:
-        ok = value > minimum if strict else value >= minimum
-    if not ok:
-        rel = "" if minimum is None else (f" > {minimum:g}" if strict else f" >= {minimum:g}")
-        none = " (or null)" if allow_none else ""
-        raise ConfigError(f"{name} must be a finite number{rel}{none}, got {value!r}")
-    return float(value)
 
 
 def _feedforward(ref: Reference, L: float) -> torch.Tensor:
@@ -87,13 +71,11 @@ class Kanayama(TrackingController):
     def __init__(self, K_x: float = 5.0, K_theta: float = 8.0, K_y: float | None = None,
                  L: float = 0.306, v_max: float | None = None, target: str = "current",
                  name: str | None = None):
-        p = "controller.tracker."
-        self.K_x = _finite(p + "K_x", K_x, minimum=0.0)
-        self.K_theta = _finite(p + "K_theta", K_theta, minimum=0.0)
-        self.K_y = (self.K_theta ** 2 / 4.0 if K_y is None
-                    else _finite(p + "K_y", K_y, minimum=0.0))
-        self.L = _finite(p + "L", L, minimum=0.0, strict=True)
-        self.v_max = _finite(p + "v_max", v_max, minimum=0.0, strict=True, allow_none=True)
+        p, c = "controller.tracker.", ConfigError
+        self.K_x, self.K_theta = number(p + "K_x", K_x, 0, error=c), number(p + "K_theta", K_theta, 0, error=c)
+        self.K_y = self.K_theta ** 2 / 4.0 if K_y is None else number(p + "K_y", K_y, 0, error=c)
+        self.L = number(p + "L", L, 0, strict=True, error=c)
+        self.v_max = number(p + "v_max", v_max, 0, strict=True, none=True, error=c)
         if target not in KANAYAMA_TARGETS:
             raise ConfigError(f"controller.tracker.target must be one of {KANAYAMA_TARGETS}, "
                               f"got {target!r}")
@@ -169,24 +151,20 @@ class NMPC(TrackingController):
                  w_terminal: float = 1.0, w_u: float = 1e-3, w_du: float = 1e-3,
                  solver: str = "sqp_qrqp", hessian: str = "exact", max_iter: int = 100,
                  tol: float = 1e-8, name: str | None = None):
-        p = "controller.tracker."
-        if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1:
-            raise ConfigError(f"{p}horizon must be an integer >= 1, got {horizon!r}")
-        if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 1:
-            raise ConfigError(f"{p}max_iter must be an integer >= 1, got {max_iter!r}")
-        if solver not in NMPC_SOLVERS:
-            raise ConfigError(f"{p}solver must be one of {NMPC_SOLVERS}, got {solver!r}")
+        p, c = "controller.tracker.", ConfigError
+        for key, v in (("horizon", horizon), ("max_iter", max_iter)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ConfigError(f"{p}{key} must be an integer >= 1, got {v!r}")
+        for key, v, known in (("solver", solver, NMPC_SOLVERS), ("hessian", hessian, NMPC_HESSIANS)):
+            if v not in known:
+                raise ConfigError(f"{p}{key} must be one of {known}, got {v!r}")
         self.H = int(horizon)
-        self.L = _finite(p + "L", L, minimum=0.0, strict=True)
-        self.Ts = _finite(p + "Ts", Ts, minimum=0.0, strict=True)
-        self.v_max = _finite(p + "v_max", v_max, minimum=0.0, strict=True, allow_none=True)
-        self.w = {k: _finite(p + k, v, minimum=0.0) for k, v in
-                  dict(w_pos=w_pos, w_theta=w_theta, w_terminal=w_terminal, w_u=w_u,
-                       w_du=w_du).items()}
-        if hessian not in NMPC_HESSIANS:
-            raise ConfigError(f"{p}hessian must be one of {NMPC_HESSIANS}, got {hessian!r}")
+        self.L, self.Ts = number(p + "L", L, 0, strict=True, error=c), number(p + "Ts", Ts, 0, strict=True, error=c)
+        self.v_max = number(p + "v_max", v_max, 0, strict=True, none=True, error=c)
+        self.w = {k: number(p + k, v, 0, error=c) for k, v in
+                  dict(w_pos=w_pos, w_theta=w_theta, w_terminal=w_terminal, w_u=w_u, w_du=w_du).items()}
         self.solver_name, self.hessian, self.max_iter = solver, hessian, int(max_iter)
-        self.tol = _finite(p + "tol", tol, minimum=0.0, strict=True)
+        self.tol = number(p + "tol", tol, 0, strict=True, error=c)
         if name is not None:
             self.name = name
         self.solve_times: list[float] = []
@@ -311,15 +289,13 @@ class NMPC(TrackingController):
             U, ok = None, False
         self.solve_times.append(time.perf_counter() - t)
         self.solve_cpu_times.append(time.thread_time() - c)
-        shifted = lambda M: np.concatenate((M[1:], M[-1:]), axis=0)
         if ok:
             U = self._clip(U)
-            u = U[0].copy()
         else:
             self.failures += 1
-            U = self._U[b]     # the warm start, i.e. the previous solution shifted once
-            u = U[0].copy()
-        self._U[b] = shifted(U)
+            U = self._U[b]  # the warm start, i.e. the previous solution shifted once
+        u = U[0].copy()
+        self._U[b] = np.concatenate((U[1:], U[-1:]), axis=0)  # shifted: the next warm start
         return u
 
 
