@@ -14,6 +14,8 @@ from typing import Callable, ClassVar, Sequence
 import numpy as np
 import torch
 
+from .checks import is_int, is_list, is_real, reals
+
 __all__ = ["Reference", "Trajectory", "Lemniscate", "Circle", "Figure8", "Sinusoid", "Line", "RoundedSquare",
            "Waypoints", "Mixed", "register", "get", "names", "TRAJECTORIES"]
 
@@ -101,25 +103,17 @@ class Trajectory:
                 continue  # period: checked below; q0 = null: start on the reference
             if isinstance(d, (int, float)) and not isinstance(d, bool):
                 # sizes in m, speeds in m/s, angles in rad: beyond 1e9 the samples overflow
-                # (abs(v) <= 1e9 first: math.isfinite overflows on a huge int)
-                if not (isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= 1e9
-                        and math.isfinite(v)):
+                if not (is_real(v) and abs(v) <= 1e9):
                     raise ValueError(f"trajectory.{f.name} must be a finite number (|value| <= 1e9), got {v!r}")
-            elif isinstance(d, (tuple, list)) or f.name == "q0":
-                if isinstance(v, (str, bytes)) or not (hasattr(v, "__len__") and hasattr(v, "__iter__")):
-                    raise ValueError(f"trajectory.{f.name} must be a list, got {v!r}")
-        p = self.period
-        if not (isinstance(p, (int, float)) and not isinstance(p, bool) and 0 < p <= 1e9 and math.isfinite(p)):
+            elif (isinstance(d, (tuple, list)) or f.name == "q0") and not is_list(v):
+                raise ValueError(f"trajectory.{f.name} must be a list, got {v!r}")
+        if not (is_real(self.period) and 0 < self.period <= 1e9):
             raise ValueError(f"trajectory.period must be a positive finite number of seconds (<= 1e9), "
                              f"got {self.period!r}")
         if not (isinstance(self.difference, str) and self.difference in ("forward", "backward")):
             raise ValueError(f"trajectory.difference must be 'forward' or 'backward', got {self.difference!r}")
-        if self.q0 is not None:
-            q0 = self.q0
-            if (isinstance(q0, (str, bytes)) or not hasattr(q0, "__len__") or len(q0) != 3
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                               for v in q0)):
-                raise ValueError(f"trajectory.q0 must be three finite numbers [x, y, theta], got {self.q0!r}")
+        if self.q0 is not None and not reals(self.q0, 3):
+            raise ValueError(f"trajectory.q0 must be three finite numbers [x, y, theta], got {self.q0!r}")
 
     def position(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
@@ -181,13 +175,12 @@ class Lemniscate(Trajectory):
 
 
 def _finite_pair(name, v):
-    v = list(v)
-    if len(v) != 2 or not all(isinstance(a, (int, float)) and math.isfinite(a) for a in v):
+    if not reals(v, 2):
         raise ValueError(f"trajectory.{name} must be two finite numbers, got {v!r}")
 
 
 def _positive(name, v):
-    if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+    if not (is_real(v) and v > 0):
         raise ValueError(f"trajectory.{name} must be a positive finite number, got {v!r}")
 
 
@@ -207,11 +200,8 @@ class Circle(Trajectory):
         super().__post_init__()
         _positive("radius", self.radius)
         _finite_pair("centre", self.centre)
-        if isinstance(self.direction, bool) or self.direction not in (1, -1):
+        if self.direction not in (1, -1):
             raise ValueError(f"trajectory.direction must be 1 or -1, got {self.direction!r}")
-        if not (isinstance(self.phase, (int, float)) and not isinstance(self.phase, bool)
-                and math.isfinite(self.phase)):
-            raise ValueError(f"trajectory.phase must be a finite number (rad), got {self.phase!r}")
 
     def position(self, t):
         a = self.phase + self.direction * 2.0 * math.pi * t / self.period
@@ -277,9 +267,6 @@ class Line(Trajectory):
         super().__post_init__()
         _positive("speed", self.speed)
         _finite_pair("start", self.start)
-        h = self.heading
-        if not (isinstance(h, (int, float)) and not isinstance(h, bool) and math.isfinite(h)):
-            raise ValueError(f"trajectory.heading must be a finite number (rad), got {self.heading!r}")
 
     def position(self, t):
         return (self.start[0] + self.speed * t * math.cos(self.heading),
@@ -346,17 +333,11 @@ class Waypoints(Trajectory):
     period: float | None = None
 
     def __post_init__(self):
-        seq = lambda v: not isinstance(v, (str, bytes)) and hasattr(v, "__len__") and hasattr(v, "__iter__")
-        if not seq(self.points):
-            raise ValueError(f"trajectory.points must be a list of [x, y] pairs, got {self.points!r}")
-        if len(self.points) < 2:
-            raise ValueError(f"trajectory.points needs at least two points, got {len(self.points)}")
-        for p in self.points:
-            if not seq(p) or len(p) != 2 or not all(isinstance(a, (int, float)) and not isinstance(a, bool)
-                                                    and math.isfinite(a) for a in p):
-                raise ValueError(f"trajectory.points must be [x, y] pairs of finite numbers, got {p!r}")
-        pts = [list(p) for p in self.points]
-        arr = np.asarray(pts, dtype=np.float64)
+        # checked before the base class: the period of null comes from the spline's length
+        if not (is_list(self.points) and len(self.points) >= 2 and all(reals(p, 2) for p in self.points)):
+            raise ValueError(f"trajectory.points must be a list of two or more [x, y] pairs of finite numbers, "
+                             f"got {self.points!r}")
+        arr = np.asarray([list(p) for p in self.points], dtype=np.float64)
         if (np.hypot(*np.diff(arr, axis=0).T) < 1e-9).any():
             raise ValueError("trajectory.points has repeated consecutive points")
         _positive("speed", self.speed)
@@ -436,32 +417,22 @@ class Mixed(Trajectory):
     def __post_init__(self):
         super().__post_init__()
         known = ", ".join(n for n in names() if n != "mixed")
-        if isinstance(self.kinds, (str, bytes)) or not hasattr(self.kinds, "__iter__") or not list(self.kinds):
-            raise ValueError(f"trajectory.kinds must be a non-empty list of trajectory names ({known}), "
-                             f"got {self.kinds!r}")
-        for k in self.kinds:
+        if not len(self.kinds):  # the base class made sure it is a list
+            raise ValueError(f"trajectory.kinds must be a non-empty list of trajectory names ({known}), got []")
+        for key, k in [("kinds", k) for k in self.kinds] + [("first", self.first)]:
             if not isinstance(k, str) or k not in TRAJECTORIES or k == "mixed":
-                raise ValueError(f"trajectory.kinds: unknown trajectory {k!r}; known: {known}")
-        if not isinstance(self.first, str) or self.first not in TRAJECTORIES or self.first == "mixed":
-            raise ValueError(f"trajectory.first: unknown trajectory {self.first!r}; known: {known}")
-
-        def real(v):
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
+                raise ValueError(f"trajectory.{key}: unknown trajectory {k!r}; known: {known}")
         for key in ("n", "steps", "seed"):
-            v = getattr(self, key)
             low = 0 if key == "seed" else 1
-            if not (real(v) and float(v).is_integer() and low <= v < 2 ** 31):
-                raise ValueError(f"trajectory.{key} must be an integer >= {low}, got {v!r}")
+            if not is_int(getattr(self, key), low):
+                raise ValueError(f"trajectory.{key} must be an integer >= {low}, got {getattr(self, key)!r}")
         for key, top in (("period_range", 1e9), ("scale_range", 1e3)):
             v = getattr(self, key)
-            if (isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != 2
-                    or not all(real(a) and 0 < a <= top for a in v) or v[0] > v[1]):
+            if not (reals(v, 2) and all(0 < a <= top for a in v) and v[0] <= v[1]):
                 raise ValueError(f"trajectory.{key} must be [lo, hi] with 0 < lo <= hi <= {top:g}, got {v!r}")
-        v = self.start_noise
-        if (isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != 3
-                or not all(real(a) and a >= 0 for a in v)):
-            raise ValueError(f"trajectory.start_noise must be three non-negative numbers (m, m, rad), got {v!r}")
+        if not (reals(self.start_noise, 3) and min(self.start_noise) >= 0):
+            raise ValueError(f"trajectory.start_noise must be three non-negative numbers (m, m, rad), "
+                             f"got {self.start_noise!r}")
 
     def _draw(self, rng: np.random.Generator, kind: str) -> Trajectory:
         cls = TRAJECTORIES[kind]
