@@ -14,6 +14,7 @@ from typing import Sequence
 
 import torch
 
+from .checks import is_int, is_list, is_real, reals
 from .robot import Unicycle
 
 __all__ = ["HybridPRBS", "ExcitationData", "prbs"]
@@ -91,57 +92,33 @@ class HybridPRBS:
     max_trials: int = 2_000_000
 
     def __post_init__(self):
-        # every check names the full config key and what is allowed, and raises ValueError
-        # only (never a TypeError from a value of the wrong type)
-        def is_num(v):
-            try:
-                return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            except OverflowError:  # an int beyond the float range
-                return False
-
-        def is_int(v):
-            return is_num(v) and float(v).is_integer() and abs(v) < 2 ** 31
-
-        def _show(v):
+        def fail(key, why):  # names the full config key and what is allowed
+            v = getattr(self, key)
             if isinstance(v, (list, tuple)):
-                return repr([list(a) if isinstance(a, (list, tuple)) else a for a in v])
-            return repr(v)
-
-        def pair(key, v, what):
-            if isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != 2 or not all(map(is_num, v)):
-                raise ValueError(f"excitation.{key}={_show(v)}: must be {what}")
-            return [float(a) for a in v]
+                v = [list(a) if isinstance(a, (list, tuple)) else a for a in v]
+            raise ValueError(f"excitation.{key}={v!r}: {why}")
 
         for key, low in (("n_patterns", 2), ("n_sequences", 1), ("small_hold", 1), ("batch", 1),
                          ("max_trials", 1)):
-            v = getattr(self, key)
-            if not (is_int(v) and v >= low):
-                raise ValueError(f"excitation.{key}={v!r}: must be an integer >= {low}")
-        lo, hi = pair("level_range", self.level_range, "[lo, hi] m/s, two finite numbers with lo < hi")
-        if not lo < hi:
-            raise ValueError(f"excitation.level_range={_show(self.level_range)}: must be [lo, hi] with lo < hi")
+            if not is_int(getattr(self, key), low):
+                fail(key, f"must be an integer >= {low}")
+        if not (reals(self.level_range, 2) and self.level_range[0] < self.level_range[1]):
+            fail("level_range", "must be [lo, hi] m/s, two finite numbers with lo < hi")
         h = self.hold
-        if (isinstance(h, (str, bytes)) or not hasattr(h, "__len__") or len(h) != 2 or not all(map(is_int, h))
-                or not 1 <= h[0] <= h[1]):
-            raise ValueError(f"excitation.hold={_show(h)}: must be [min, max] samples, integers with "
-                             f"1 <= min <= max")
-        if not (is_num(self.small_amplitude) and self.small_amplitude >= 0):
-            raise ValueError(f"excitation.small_amplitude={self.small_amplitude!r}: must be a finite number >= 0")
-        q0 = self.q0
-        if isinstance(q0, (str, bytes)) or not hasattr(q0, "__len__") or len(q0) != 3 or not all(map(is_num, q0)):
-            raise ValueError(f"excitation.q0={_show(q0)}: must be three finite numbers [x, y, theta]")
-        if self.box is not None:
-            b = self.box
-            if (isinstance(b, (str, bytes)) or not hasattr(b, "__len__") or len(b) != 2
-                    or not all(not isinstance(r, (str, bytes)) and hasattr(r, "__len__") and len(r) == 3
-                               and all(map(is_num, r)) for r in b)):
-                raise ValueError(f"excitation.box={_show(b)}: must be [[x_lo, y_lo, th_lo], [x_hi, y_hi, th_hi]] "
-                                 f"of finite numbers, or null")
-            blo, bhi = b
-            if not all(a < c for a, c in zip(blo, bhi)):
-                raise ValueError(f"excitation.box={_show(b)}: every lower bound must be below its upper bound")
-            if not all(a < q < c for a, q, c in zip(blo, q0, bhi)):
-                raise ValueError(f"excitation.box={_show(b)}: must contain excitation.q0={_show(q0)}")
+        if not (is_list(h, 2) and all(is_int(a, 1) for a in h) and h[0] <= h[1]):
+            fail("hold", "must be [min, max] samples, integers with 1 <= min <= max")
+        if not (is_real(self.small_amplitude) and self.small_amplitude >= 0):
+            fail("small_amplitude", "must be a finite number >= 0")
+        if not reals(self.q0, 3):
+            fail("q0", "must be three finite numbers [x, y, theta]")
+        b = self.box
+        if b is not None:
+            if not (is_list(b, 2) and all(reals(r, 3) for r in b)):
+                fail("box", "must be [[x_lo, y_lo, th_lo], [x_hi, y_hi, th_hi]] of finite numbers, or null")
+            if not all(a < c for a, c in zip(*b)):
+                fail("box", "every lower bound must be below its upper bound")
+            if not all(a < q < c for a, q, c in zip(b[0], self.q0, b[1])):
+                fail("box", f"must contain excitation.q0={list(self.q0)!r}")
 
     @property
     def u_range(self) -> tuple[float, float]:
@@ -155,8 +132,9 @@ class HybridPRBS:
         n = int(self.n_patterns)
         lo, hi = self.level_range
         q0 = torch.tensor(list(self.q0), dtype=dtype)
-        kept_u, kept_q, trials = [], [], 0
-        got = 0
+        kept_u, kept_q, trials, got = [], [], 0, 0
+        if self.box is not None:
+            blo, bhi = (torch.tensor(list(b), dtype=dtype) for b in self.box)
         while got < want:
             if trials >= self.max_trials:
                 raise RuntimeError(
@@ -171,14 +149,7 @@ class HybridPRBS:
                 if self.box is None:
                     q = robot.rollout(q0.expand(m, 3), u)
                 else:
-                    blo = torch.tensor(list(self.box[0]), dtype=dtype)
-                    bhi = torch.tensor(list(self.box[1]), dtype=dtype)
-                    if hasattr(robot, "rollout_inside"):
-                        ok, q = robot.rollout_inside(q0.expand(m, 3), u, blo, bhi)
-                    else:
-                        q = robot.rollout(q0.expand(m, 3), u)
-                        ok = ((q > blo) & (q < bhi)).all(dim=-1).all(dim=-1)
-                        q = q[ok]
+                    ok, q = robot.rollout_inside(q0.expand(m, 3), u, blo, bhi)
             if self.box is not None:
                 u = u[ok]
             take = min(want - got, u.shape[0])
