@@ -12,24 +12,30 @@ The rollout keeps the applied wheel speeds and the true L, so replaying eq. 4 re
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import torch
 
+from .checks import is_int, number, reals
 from .robot import Unicycle, body_to_wheels, wheels_to_body
 
 __all__ = ["Scenario", "Disturbance", "Mismatch", "Dynamics", "Actuation"]
 
 
-def _finite_list(key, v, n, nonneg=False):
-    v = list(v)
-    if len(v) != n or not all(isinstance(a, (int, float)) and math.isfinite(a) for a in v):
-        raise ValueError(f"scenario.{key} must be {n} finite numbers, got {v!r}")
-    if nonneg and any(a < 0 for a in v):
-        raise ValueError(f"scenario.{key} must be non-negative, got {v!r}")
-    return [float(a) for a in v]
+def _floats(key, v, n, nonneg=False):
+    """``v`` as ``n`` floats in its own kind of sequence (torch cannot take a Python int
+    beyond int64), else a ValueError naming ``key``."""
+    if not reals(v, n):
+        raise ValueError(f"{key} must be {n} finite numbers, got {v!r}")
+    if nonneg and min(v) < 0:
+        raise ValueError(f"{key} must be non-negative, got {list(v)!r}")
+    return (tuple if isinstance(v, tuple) else list)(float(a) for a in v)
+
+
+def _set(obj, **values) -> None:
+    for k, v in values.items():
+        object.__setattr__(obj, k, v)
 
 
 @dataclass(frozen=True)
@@ -45,19 +51,9 @@ class Disturbance:
     def __post_init__(self):
         if not (isinstance(self.kind, str) and self.kind in ("none", "constant", "step", "random")):
             raise ValueError(f"scenario.disturbance.kind must be none|constant|step|random, got {self.kind!r}")
-        for key, v in (("value", self.value), ("std", self.std)):
-            if isinstance(v, (str, bytes)) or not hasattr(v, "__iter__"):
-                raise ValueError(f"scenario.disturbance.{key} must be 2 finite numbers, got {v!r}")
-        _finite_list("disturbance.value", self.value, 2)
-        _finite_list("disturbance.std", self.std, 2, nonneg=True)
-        t = self.time
-        if not (isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) and t >= 0):
-            raise ValueError(f"scenario.disturbance.time must be a non-negative number, got {self.time!r}")
-        # store numbers as floats (torch.tensor cannot take a Python int beyond int64)
-        object.__setattr__(self, "time", float(t))
-        for key in ("value", "std"):
-            v = getattr(self, key)
-            object.__setattr__(self, key, (tuple if isinstance(v, tuple) else list)(float(a) for a in v))
+        _set(self, value=_floats("scenario.disturbance.value", self.value, 2),
+             std=_floats("scenario.disturbance.std", self.std, 2, nonneg=True),
+             time=number("scenario.disturbance.time", self.time, 0))
 
 
 @dataclass(frozen=True)
@@ -69,11 +65,8 @@ class Mismatch:
     left_wheel: float = 0.0
 
     def __post_init__(self):
-        for k in ("L", "right_wheel", "left_wheel"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > -1):
-                raise ValueError(f"scenario.mismatch.{k} must be a finite fraction > -1, got {v!r}")
-            object.__setattr__(self, k, float(v))
+        _set(self, **{k: number(f"scenario.mismatch.{k}", getattr(self, k), -1, strict=True)
+                      for k in ("L", "right_wheel", "left_wheel")})
 
 
 @dataclass(frozen=True)
@@ -99,21 +92,11 @@ class Dynamics:
     def __post_init__(self):
         if not (isinstance(self.kind, str) and self.kind in ("none", "first_order", "pd")):
             raise ValueError(f"scenario.dynamics.kind must be none|first_order|pd, got {self.kind!r}")
-        for k in ("mass", "inertia", "kp_v", "kp_w"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
-                raise ValueError(f"scenario.dynamics.{k} must be a positive finite number, got {v!r}")
-        for k in ("kd_v", "kd_w"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"scenario.dynamics.{k} must be a non-negative finite number, got {v!r}")
-        n = self.substeps
-        if not (isinstance(n, (int, float)) and not isinstance(n, bool) and math.isfinite(n)
-                and float(n).is_integer() and 1 <= n < 2 ** 31):
+        _set(self, **{k: number(f"scenario.dynamics.{k}", getattr(self, k), 0, strict=not k.startswith("kd"))
+                      for k in ("mass", "inertia", "kp_v", "kp_w", "kd_v", "kd_w")})
+        if not is_int(self.substeps, 1):
             raise ValueError(f"scenario.dynamics.substeps must be an integer >= 1, got {self.substeps!r}")
-        for k in ("mass", "inertia", "kp_v", "kp_w", "kd_v", "kd_w"):
-            object.__setattr__(self, k, float(getattr(self, k)))
-        object.__setattr__(self, "substeps", int(n))
+        _set(self, substeps=int(self.substeps))
 
 
 @dataclass(frozen=True)
@@ -140,26 +123,11 @@ class Scenario:
     name: str = "default"
 
     def __post_init__(self):
-        def real(v):
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-        if not (real(self.periods) and self.periods > 0):
-            raise ValueError(f"scenario.periods must be a positive number, got {self.periods!r}")
-        for key, v in (("q0_offset", self.q0_offset), ("noise_std", self.noise_std)):
-            if isinstance(v, (str, bytes)) or not hasattr(v, "__iter__"):
-                raise ValueError(f"scenario.{key} must be 3 finite numbers, got {v!r}")
-        _finite_list("q0_offset", self.q0_offset, 3)
-        _finite_list("noise_std", self.noise_std, 3, nonneg=True)
-        if self.v_max is not None and not (real(self.v_max) and self.v_max > 0):
-            raise ValueError(f"scenario.v_max must be a positive number or null, got {self.v_max!r}")
-        # store numbers as floats (torch cannot take a Python int beyond int64)
-        object.__setattr__(self, "periods", float(self.periods))
-        if self.v_max is not None:
-            object.__setattr__(self, "v_max", float(self.v_max))
-        for key in ("q0_offset", "noise_std"):
-            v = getattr(self, key)
-            object.__setattr__(self, key, (tuple if isinstance(v, tuple) else list)(float(a) for a in v))
-        if not (real(self.seed) and float(self.seed).is_integer() and 0 <= self.seed < 2 ** 63):
+        _set(self, periods=number("scenario.periods", self.periods, 0, strict=True),
+             q0_offset=_floats("scenario.q0_offset", self.q0_offset, 3),
+             noise_std=_floats("scenario.noise_std", self.noise_std, 3, nonneg=True),
+             v_max=number("scenario.v_max", self.v_max, 0, strict=True, none=True))
+        if not is_int(self.seed, 0, 2 ** 63):
             raise ValueError(f"scenario.seed must be a non-negative integer, got {self.seed!r}")
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"scenario.name must be a non-empty string, got {self.name!r}")
@@ -167,7 +135,7 @@ class Scenario:
             v = getattr(self, k)
             if isinstance(v, dict):
                 try:
-                    object.__setattr__(self, k, cls(**v))
+                    _set(self, **{k: cls(**v)})
                 except TypeError as e:
                     raise ValueError(f"scenario.{k}: {e}") from None
             elif not isinstance(v, cls):
