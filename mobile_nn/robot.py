@@ -6,11 +6,12 @@ robots (or a population of seeds) is just a shape.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-import math
-
 import torch
+
+from .checks import number
 
 __all__ = ["Unicycle", "wheels_to_body", "body_to_wheels", "accessibility_matrix",
            "nonholonomic_residual", "wrap_angle", "robot_frame_error"]
@@ -88,15 +89,8 @@ class Unicycle:
     Ts: float = 0.1
 
     def __post_init__(self):
-        for name in ("L", "Ts"):
-            v = getattr(self, name)
-            try:
-                f = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else float("nan")
-            except OverflowError:  # an int beyond the float range
-                f = float("inf")
-            if not (f > 0 and f != float("inf")):
-                raise ValueError(f"robot.{name} must be a positive finite number, got {v!r}")
-            object.__setattr__(self, name, f)  # an int computes as a float (torch cannot take a huge int)
+        for name in ("L", "Ts"):  # stored as floats: torch cannot take a huge int
+            object.__setattr__(self, name, number(f"robot.{name}", getattr(self, name), 0, strict=True))
 
     def derivative(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Eq. 4: qdot (..., 3) for pose (..., 3) and wheel speeds (..., 2)."""
