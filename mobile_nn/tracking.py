@@ -13,6 +13,7 @@ import time
 import torch
 
 from .control import NeuralPolicy, model_loss
+from .robot import wrap_angle
 from .trajectories import Reference
 
 __all__ = ["TrackingController", "NeuralTracker"]
@@ -72,18 +73,19 @@ class NeuralTracker(TrackingController):
     def __init__(self, controller, predictor=None, adapt: bool = False, adapt_lr: float = 0.01,
                  adapt_optimizer: str = "sgd", frame: str = "exact", name: str | None = None,
                  adapt_error: str = "measured"):
-        if adapt_error not in ("measured", "model"):
-            raise ValueError(f"controller.adapt_error must be 'measured' or 'model', got {adapt_error!r}")
-        self.adapt_error = adapt_error
+        choices = {"adapt_optimizer": (adapt_optimizer, ("sgd", "adam")), "frame": (frame, ("exact", "literal")),
+                   "adapt_error": (adapt_error, ("measured", "model"))}
+        for key, (v, known) in choices.items():
+            if v not in known:
+                raise ValueError(f"controller.{key} must be one of {known}, got {v!r}")
         if adapt and predictor is None:
             raise ValueError("controller.adapt=true needs the predictor")
-        self.controller, self.predictor, self.adapt = controller, predictor, bool(adapt)
+        self.controller, self.predictor, self.adapt, self.adapt_error = controller, predictor, bool(adapt), adapt_error
         self.adapt_lr, self.adapt_optimizer, self.frame = float(adapt_lr), adapt_optimizer, frame
         self.name = name or ("neural_adaptive" if adapt else "neural")
         self._initial = {k: v.clone() for k, v in controller.state_dict().items()}
         if predictor is not None:
-            for p in predictor.parameters():
-                p.requires_grad_(False)
+            predictor.requires_grad_(False)
 
     def reset(self, q0, ref):
         super().reset(q0, ref)
@@ -124,7 +126,7 @@ class NeuralTracker(TrackingController):
         else:
             # surrogate whose gradient in u is -J^T e with e the measured world-frame error
             e = qe[k + 1] - q_next
-            e = torch.cat((e[..., :2], torch.atan2(torch.sin(e[..., 2:]), torch.cos(e[..., 2:]))), -1)
+            e = torch.cat((e[..., :2], wrap_angle(e[..., 2:])), -1)
             loss = -(e.detach() * q_m).sum()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
