@@ -31,6 +31,7 @@ import yaml
 from torch import nn
 
 from .checkpoint import atomic_write_bytes, load_checkpoint
+from .checks import number
 from .errors import CheckpointError
 from .models import from_checkpoint
 from .models.base import Controller, Predictor
@@ -55,32 +56,20 @@ EXPORT_VERSION = 1
 
 
 # ---------------------------------------------------------------------------- building
-def _rebuild(payload: dict, path: Path, role: str, supported: str):
-    """A model rebuilt by :func:`mobile_nn.models.from_checkpoint`, restricted to the kind
-    the step API and the exporters know (they use the Elman context state directly)."""
-    kind = (payload.get("metadata") or {}).get("kind")
-    if kind != supported:
-        raise CheckpointError(f"{path}: {role} kind {kind!r} is not supported (known: {supported})")
-    model = from_checkpoint(payload, path)
-    model.eval()
-    return model
-
-
-def build_controller(payload: dict, path: str | Path = "controller.pt") -> Controller:
-    """An :class:`MLPController` rebuilt from a loaded checkpoint (sizes from its metadata)."""
-    return _rebuild(payload, Path(path), "controller", "mlp")
-
-
-def build_predictor(payload: dict, path: str | Path = "predictor.pt") -> Predictor:
-    """A :class:`ModifiedElman` rebuilt from a loaded checkpoint (alpha, beta come with the weights)."""
-    return _rebuild(payload, Path(path), "predictor", "elman")
+def _load_model(path: Path, kind: str):
+    """The model in checkpoint ``path``, rebuilt by :func:`mobile_nn.models.from_checkpoint`,
+    of the one kind the step API and the exporters know (they use the Elman context state
+    directly)."""
+    payload = load_checkpoint(path)
+    got = (payload.get("metadata") or {}).get("kind")
+    if got != kind:
+        raise CheckpointError(f"{path}: {path.stem} kind {got!r} is not supported (known: {kind})")
+    return from_checkpoint(payload, path).eval()
 
 
 def _read_config(run_dir: Path) -> dict:
-    path = run_dir / "config.yaml"
-    if not path.is_file():
-        path = run_dir / ".hydra" / "config.yaml"
-    if not path.is_file():
+    path = next((p for p in (run_dir / "config.yaml", run_dir / ".hydra" / "config.yaml") if p.is_file()), None)
+    if path is None:
         raise CheckpointError(f"{run_dir} has no config.yaml (is it a run directory of scripts/train.py?)")
     try:
         cfg = yaml.safe_load(path.read_text())
@@ -107,20 +96,13 @@ def load_models(run_dir: str | Path, need_predictor: bool = False):
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise CheckpointError(f"run directory not found: {run_dir}")
-    cpath = run_dir / "controller.pt"
-    controller = build_controller(load_checkpoint(cpath), cpath)
-    ppath = run_dir / "predictor.pt"
-    predictor = None
-    if ppath.is_file() or need_predictor:
-        predictor = build_predictor(load_checkpoint(ppath), ppath)
+    controller, predictor = _load_model(run_dir / "controller.pt", "mlp"), None
+    if (run_dir / "predictor.pt").is_file() or need_predictor:
+        predictor = _load_model(run_dir / "predictor.pt", "elman")
         if predictor.scaling != controller.scaling:
             raise CheckpointError(f"{run_dir}: controller.pt and predictor.pt have different scalings "
                                   "(they come from different runs)")
     return controller, predictor, _read_config(run_dir)
-
-
-def _class_path(cls) -> str:
-    return f"{cls.__module__}.{cls.__qualname__}"
 
 
 def build_trajectory(spec) -> Trajectory:
@@ -144,7 +126,7 @@ def build_trajectory(spec) -> Trajectory:
         if name is None:
             raise ValueError("a trajectory mapping needs '_target_' (a class path) or 'name' (a registry name)")
         return _trajectories.get(name, **params)
-    by_path = {_class_path(c): c for c in TRAJECTORIES.values()}
+    by_path = {f"{c.__module__}.{c.__qualname__}": c for c in TRAJECTORIES.values()}
     cls = by_path.get(target)
     if cls is None:
         mod, _, attr = str(target).rpartition(".")
@@ -185,32 +167,19 @@ class Policy:
 
     def __init__(self, controller: Controller, predictor: Predictor | None = None, *, Ts: float,
                  trajectory=None, L: float = 0.306, adapt: bool = False, adapt_lr: float = 0.01,
-                 adapt_optimizer: str = "sgd", frame: str = "exact", adapt_error: str | None = None,
-                 config: dict | None = None, run_dir: str | Path | None = None):
-        if not (isinstance(Ts, (int, float)) and math.isfinite(Ts) and Ts > 0):
-            raise ValueError(f"Ts must be a positive finite number, got {Ts!r}")
-        if not (isinstance(adapt_lr, (int, float)) and math.isfinite(adapt_lr) and adapt_lr > 0):
-            raise ValueError(f"adapt_lr must be a positive finite number, got {adapt_lr!r}")
-        if adapt_optimizer not in ("sgd", "adam"):
-            raise ValueError(f"adapt_optimizer must be 'sgd' or 'adam', got {adapt_optimizer!r}")
-        if frame not in ("exact", "literal"):
-            raise ValueError(f"frame must be 'exact' or 'literal', got {frame!r}")
-        if adapt and predictor is None:
-            raise ValueError("adapt=True needs the predictor (predictor.pt)")
+                 adapt_optimizer: str = "sgd", frame: str = "exact", adapt_error: str | None = None):
         self.controller, self.predictor = controller, predictor
-        self.Ts, self.L = float(Ts), float(L)
+        self.Ts, self.L = number("Ts", Ts, 0, strict=True), float(L)
+        number("adapt_lr", adapt_lr, 0, strict=True)
         self.dtype = next(controller.parameters()).dtype
-        self.config, self.run_dir = config or {}, None if run_dir is None else Path(run_dir)
-        if trajectory is None:
-            trajectory = "lemniscate"
         if isinstance(trajectory, Reference):
             if abs(trajectory.Ts - self.Ts) > 1e-12 * max(1.0, self.Ts):
                 raise ValueError(f"the reference is sampled at Ts={trajectory.Ts}, the controller at Ts={self.Ts}")
             self.trajectory = None
-            self._ref = Reference(trajectory.t, trajectory.q_ext.to(self.dtype), trajectory.v.to(self.dtype),
-                                  trajectory.omega.to(self.dtype), trajectory.Ts, trajectory.period_steps)
+            self._ref = dataclasses.replace(trajectory, **{k: getattr(trajectory, k).to(self.dtype)
+                                                           for k in ("q_ext", "v", "omega")})
         else:
-            self.trajectory = build_trajectory(trajectory)
+            self.trajectory = build_trajectory("lemniscate" if trajectory is None else trajectory)
             self._ref = self.trajectory.reference(max(1, int(round(self.trajectory.period / self.Ts))), self.Ts,
                                                   dtype=self.dtype)
         self.adapt = bool(adapt)
@@ -263,11 +232,7 @@ class Policy:
         """Start a run: from ``q0`` (3,) for one robot or (B, 3) for a batch (default: the
         trajectory's start pose). Clears the previous control and the predictor's state
         and, when adapting, restores the trained weights."""
-        q = self._as_tensor(self.start_pose if q0 is None else q0, "q0")
-        if q.dim() not in (1, 2) or q.shape[-1] != 3:
-            raise ValueError(f"q0 must have shape (3,) or (B, 3), got {tuple(q.shape)}")
-        if not bool(torch.isfinite(q).all()):
-            raise ValueError(f"q0 must be finite, got {q.tolist()}")
+        q = self._pose(self.start_pose if q0 is None else q0, "q0")
         self.tracker.reset(q, self._ref)
         self._batch = tuple(q.shape[:-1])
         self._last = None
@@ -275,36 +240,30 @@ class Policy:
     def step(self, pose, t: float) -> tuple[float, float]:
         """Wheel speeds (VR, VL) in m/s for one robot at measured ``pose`` (x, y, theta)
         and time ``t`` (s) since the start of the reference."""
-        q = self._pose(pose, (3,), "pose")
+        q = self._pose(pose, "pose", (1,))
         u = self._step(q, t)
         return float(u[0]), float(u[1])
 
     def step_batch(self, poses, t: float):
         """(B, 2) wheel speeds for (B, 3) poses at one time ``t``; a tensor in gives a
         tensor out (in its dtype), anything else an ndarray."""
-        q = self._pose(poses, None, "poses")
+        q = self._pose(poses, "poses", (2,))
         u = self._step(q, t)
         if isinstance(poses, torch.Tensor):  # a copy: u is also the next step's u_prev
             return u.to(poses.dtype if poses.is_floating_point() else self.dtype, copy=True)
         return u.numpy().copy()
 
-    def _as_tensor(self, x, what) -> torch.Tensor:
-        """A copy (the caller may reuse its buffer; the policy keeps the last pose)."""
+    def _pose(self, x, what: str, dims=(1, 2)) -> torch.Tensor:
+        """A finite copy of ``x`` (the caller may reuse its buffer; the policy keeps the last
+        pose) of shape (3,) (``dims`` (1,)), (B, 3) (``dims`` (2,)) or either."""
         try:
-            if isinstance(x, torch.Tensor):
-                return x.detach().to(self.dtype, copy=True)
-            return torch.tensor(x, dtype=self.dtype)
+            q = x.detach().to(self.dtype, copy=True) if isinstance(x, torch.Tensor) else torch.tensor(x, dtype=self.dtype)
         except (TypeError, ValueError, RuntimeError):
             raise ValueError(f"{what} must be numbers, got {type(x).__name__}") from None
-
-    def _pose(self, pose, shape, what) -> torch.Tensor:
-        q = self._as_tensor(pose, what)
-        if shape is not None:
-            if tuple(q.shape) != shape:
-                raise ValueError(f"{what} must have shape {shape} (x, y, theta), got {tuple(q.shape)}"
-                                 + ("; use step_batch for a batch" if q.dim() == 2 else ""))
-        elif q.dim() != 2 or q.shape[-1] != 3:
-            raise ValueError(f"{what} must have shape (B, 3), got {tuple(q.shape)}; use step for one robot")
+        if q.dim() not in dims or q.shape[-1] != 3:
+            shapes = " or ".join(("(3,)", "(B, 3)")[d - 1] for d in dims)
+            hint = {(1,): "; use step_batch for a batch", (2,): "; use step for one robot"}.get(dims, "")
+            raise ValueError(f"{what} must have shape {shapes} (x, y, theta), got {tuple(q.shape)}{hint}")
         if not bool(torch.isfinite(q).all()):
             raise ValueError(f"{what} must be finite, got {q.tolist()}")
         return q
@@ -375,7 +334,7 @@ def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None
                   adapt_lr=pick(adapt_lr, "adapt_lr", 0.01),
                   adapt_optimizer=pick(adapt_optimizer, "adapt_optimizer", "sgd"),
                   adapt_error=pick(adapt_error, "adapt_error", None),
-                  frame=pick(frame, "frame", "exact"), config=cfg, run_dir=run_dir)
+                  frame=pick(frame, "frame", "exact"))
 
 
 # ---------------------------------------------------------------------------- export
@@ -398,28 +357,19 @@ class ControllerGraph(nn.Module):
         return q_next, hco_next, h_next
 
 
-class _PredictorStep(nn.Module):
-    """:meth:`ControllerGraph.predict` as a ``forward`` (torch.export and the ONNX exporter
-    take one method), holding only the predictor, so that its program has only its weights."""
-
-    def __init__(self, predictor: Predictor):
-        super().__init__()
-        self.predictor = predictor
+class _PredictorStep(ControllerGraph):
+    """:meth:`ControllerGraph.predict` as ``forward`` (torch.export and the ONNX exporter take
+    one method), built with only the predictor, so that its program has only its weights."""
 
     forward = ControllerGraph.predict
 
 
 def _export_copy(policy: Policy, dtype: torch.dtype | None, with_predictor: bool) -> ControllerGraph:
-    dtype = dtype or policy.dtype
-    c = copy.deepcopy(policy.controller).to(dtype).eval()
-    p = None
-    if with_predictor and policy.predictor is not None:
-        p = copy.deepcopy(policy.predictor).to(dtype).eval()
-    for m in (c, p):
-        if m is not None:
-            for par in m.parameters():
-                par.requires_grad_(False)
-    return ControllerGraph(c, p).eval()
+    """Frozen copies of the policy's networks in ``dtype`` (default: the policy's)."""
+    def frozen(m):
+        return None if m is None else copy.deepcopy(m).to(dtype or policy.dtype).eval().requires_grad_(False)
+
+    return ControllerGraph(frozen(policy.controller), frozen(policy.predictor) if with_predictor else None).eval()
 
 
 def _examples(graph: ControllerGraph, batch: int, seed: int = 0):
@@ -447,7 +397,7 @@ def _programs(policy: Policy, path: str | Path, dtype, predictor: bool, fmt: str
     if pred is not None:
         ppath = path.with_name(path.stem + ".predictor" + suffix)
         md["predictor_file"] = ppath.name
-        jobs.append((ppath, _PredictorStep(graph.predictor).eval(), pred, list(PREDICTOR_INPUT_NAMES),
+        jobs.append((ppath, _PredictorStep(None, graph.predictor).eval(), pred, list(PREDICTOR_INPUT_NAMES),
                      list(PREDICTOR_OUTPUT_NAMES)))
     return graph, md, jobs
 
@@ -503,8 +453,18 @@ def _check_graph(run, graph: ControllerGraph, what: str) -> None:
                 raise RuntimeError(f"exported {what} predictor differs from the PyTorch one by {err:.3g}")
 
 
-def _numpy(out):
-    return out.numpy() if isinstance(out, torch.Tensor) else [o.numpy() for o in out]
+def _export(policy: Policy, path, dtype, predictor: bool, fmt: str, build, load) -> list[Path]:
+    """What every format shares: ``build(module, example args, input names, output names,
+    metadata) -> bytes`` makes each program, ``load(blobs) -> run(method, args)`` (None: no
+    runtime to check with) runs them to compare with PyTorch, then they are written."""
+    graph, md, jobs = _programs(policy, path, dtype, predictor, fmt, "." + fmt)
+    blobs = [(out, build(module, args, ins, outs, md)) for out, module, args, ins, outs in jobs]
+    run = load([blob for _, blob in blobs])
+    if run is not None:
+        _check_graph(run, graph, fmt)
+    for out, blob in blobs:
+        atomic_write_bytes(out, blob)
+    return [out for out, _ in blobs]
 
 
 def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = None,
@@ -525,26 +485,27 @@ def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = Non
     Returns:
         The files written (after checking that they load and agree with PyTorch).
     """
-    graph, md, jobs = _programs(policy, path, dtype, predictor, "pt2", ".pt2")
-    blobs, loaded = [], {}
-    for (out, module, args, _, _), method in zip(jobs, ("forward", "predict")):
+    def build(module, args, _ins, _outs, md):
+        buf = io.BytesIO()
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch's own FutureWarnings from inside export/save
             ep = torch.export.export(module, args, dynamic_shapes=_dynamic_batch(args))
-            buf = io.BytesIO()
             torch.export.save(ep, buf, extra_files={"mobile_nn.json": json.dumps(md, indent=1)})
-            buf.seek(0)
-            loaded[method] = torch.export.load(buf).module()  # check the bytes that will be written
-        blobs.append((out, buf.getvalue()))
+        return buf.getvalue()
 
-    def run(method, args):
-        with torch.no_grad():
-            return _numpy(loaded[method](*args))
+    def load(blobs):  # the bytes that will be written
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            loaded = dict(zip(("forward", "predict"), [torch.export.load(io.BytesIO(b)).module() for b in blobs]))
 
-    _check_graph(run, graph, "pt2")
-    for out, blob in blobs:
-        atomic_write_bytes(out, blob)
-    return [out for out, _ in blobs]
+        def run(method, args):
+            with torch.no_grad():
+                out = loaded[method](*args)
+            return out.numpy() if isinstance(out, torch.Tensor) else [o.numpy() for o in out]
+
+        return run
+
+    return _export(policy, path, dtype, predictor, "pt2", build, load)
 
 
 def _onnx_translations() -> dict:
@@ -578,44 +539,42 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
     except ImportError:
         raise ImportError("ONNX export needs the onnx and onnxscript packages: "
                           "pip install 'mobile-nn[onnx]' onnxscript") from None
-    graph, md, jobs = _programs(policy, path, dtype, predictor, "onnx", ".onnx")
-    blobs = []
+    translations = _onnx_translations()
+
+    def build(module, args, ins, outs, md):
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = torch.onnx.export(module, args, dynamo=True, opset_version=opset, input_names=ins,
+                                      output_names=outs, dynamic_shapes=_dynamic_batch(args),
+                                      custom_translation_table=translations, verbose=False).model_proto
+        model.producer_name = "mobile-nn"
+        entry = model.metadata_props.add()
+        entry.key, entry.value = "mobile_nn", json.dumps(md)
+        onnx.checker.check_model(model)
+        return model.SerializeToString()
+
+    def load(blobs):
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            return None
+        sessions = {m: ort.InferenceSession(b, providers=["CPUExecutionProvider"])
+                    for m, b in zip(("forward", "predict"), blobs)}
+
+        def run(method, args):
+            names = INPUT_NAMES if method == "forward" else PREDICTOR_INPUT_NAMES
+            res = sessions[method].run(None, {n: a.numpy() for n, a in zip(names, args)})
+            return res[0] if method == "forward" else res
+
+        return run
+
     log = logging.getLogger("torch.onnx")
     level = log.level
     log.setLevel(logging.ERROR)  # the exporter logs a warning per missing torchvision op
     try:
-        for out, module, args, in_names, out_names in jobs:
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                prog = torch.onnx.export(module, args, dynamo=True, opset_version=opset, input_names=in_names,
-                                         output_names=out_names, dynamic_shapes=_dynamic_batch(args),
-                                         custom_translation_table=_onnx_translations(), verbose=False)
-            model = prog.model_proto
-            model.producer_name = "mobile-nn"
-            entry = model.metadata_props.add()
-            entry.key, entry.value = "mobile_nn", json.dumps(md)
-            onnx.checker.check_model(model)
-            blobs.append((out, model.SerializeToString()))
+        return _export(policy, path, dtype, predictor, "onnx", build, load)
     finally:
         log.setLevel(level)
-    try:
-        import onnxruntime as ort
-    except ImportError:
-        ort = None
-    if ort is not None:  # check the files run and agree with PyTorch before writing them
-        sessions = {m: ort.InferenceSession(b, providers=["CPUExecutionProvider"])
-                    for m, (_, b) in zip(("forward", "predict"), blobs)}
-
-        def run(method, args):
-            s = sessions[method]
-            names = INPUT_NAMES if method == "forward" else PREDICTOR_INPUT_NAMES
-            res = s.run(None, {n: a.numpy() for n, a in zip(names, args)})
-            return res[0] if method == "forward" else res
-
-        _check_graph(run, graph, "ONNX")
-    for out, blob in blobs:
-        atomic_write_bytes(out, blob)
-    return [out for out, _ in blobs]
 
 
 _EXPORTERS = {"pt2": export_pt2, "onnx": export_onnx}
