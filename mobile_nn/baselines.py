@@ -5,9 +5,8 @@
 * :class:`NMPC`: nonlinear model-predictive control with CasADi on the nominal forward-Euler
   kinematics of :class:`~mobile_nn.robot.Unicycle`, wheel-speed bounds honoured.
 
-Neither needs training. ``python -m mobile_nn.baselines`` runs both (and a feedforward-only
-controller) on the paper's lemniscate and prints the numbers quoted in
-the README (Baselines and comparison).
+Neither needs training. ``benchmarks/baselines_report.py`` runs both on the paper's
+lemniscate and prints the numbers quoted in the docs (Baselines and comparison).
 """
 from __future__ import annotations
 
