@@ -3,14 +3,14 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test paper clean
+.PHONY: setup demo test paper docs clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# the CPU build of torch 2.13.0 first, so nothing below can pull another build
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev,baselines,onnx,gym,sweep]'
+	$(PY) -m pip install --quiet -e '.[dev,baselines,onnx,gym,sweep,docs,rl]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -23,6 +23,10 @@ test: $(STAMP)
 
 paper: $(STAMP)
 	$(PY) scripts/train.py experiment=paper
+
+# the documentation site into site/; --strict fails on a broken link or anchor
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 
 clean:
 	rm -rf outputs
