@@ -68,12 +68,7 @@ def compare(controllers: dict[str, Callable[[int, Case], TrackingController]], c
 def summarise(runs: list[dict]) -> list[dict]:
     """Mean and std over seeds per (controller, scenario)."""
     rows = []
-    keys = []
-    for r in runs:
-        k = (r["controller"], r["scenario"])
-        if k not in keys:
-            keys.append(k)
-    for ctrl, scen in keys:
+    for ctrl, scen in dict.fromkeys((r["controller"], r["scenario"]) for r in runs):
         sel = [r for r in runs if r["controller"] == ctrl and r["scenario"] == scen]
         row = {"controller": ctrl, "scenario": scen, "seeds": [r["seed"] for r in sel],
                "status": "ok" if all(r["status"] == "ok" for r in sel) else "diverged"}
@@ -112,11 +107,7 @@ def write_comparison(out_dir: str | Path, rows: list[dict], runs: list[dict],
     write_json(out / "comparison.json", rows)
     write_json(out / "comparison_runs.json", runs)
     atomic_write_bytes(out / "comparison.md", (header + markdown_table(rows)).encode())
-    scen = []
-    for _, s in episodes:
-        if s not in scen:
-            scen.append(s)
-    for s in scen:
+    for s in dict.fromkeys(sc for _, sc in episodes):
         eps = {c: e for (c, s2), e in episodes.items() if s2 == s}
         fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
         ref = next(iter(eps.values())).q_ref
@@ -129,9 +120,7 @@ def write_comparison(out_dir: str | Path, rows: list[dict], runs: list[dict],
         ax[0].set_aspect("equal", adjustable="datalim")
         ax[0].set_title(f"{s}: paths (first seed)")
         ax[0].legend(fontsize=7)
-        ax[1].set_title("applied wheel speeds (solid R, dotted L)")
-        ax[1].set_xlabel("time (s)")
-        ax[1].set_ylabel("m/s")
+        ax[1].set(title="applied wheel speeds (solid R, dotted L)", xlabel="time (s)", ylabel="m/s")
         ax[1].legend(fontsize=6, ncol=2)
         fig.tight_layout()
         save_figure(fig, out / "figures" / f"compare_{s}.png")

@@ -20,8 +20,6 @@ def summarise(per_seed: list[dict]) -> dict:
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
             continue
         a = np.asarray(vals, dtype=np.float64)
-        out[f"population.{k}.mean"] = float(a.mean())
-        out[f"population.{k}.std"] = float(a.std())
-        out[f"population.{k}.min"] = float(a.min())
-        out[f"population.{k}.max"] = float(a.max())
+        for stat in ("mean", "std", "min", "max"):
+            out[f"population.{k}.{stat}"] = float(getattr(a, stat)())
     return out
