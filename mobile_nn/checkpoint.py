@@ -62,9 +62,8 @@ def checkpoint_payload(model: torch.nn.Module, extra: dict | None = None) -> dic
 
 def save_checkpoint(path, model: torch.nn.Module, extra: dict | None = None) -> None:
     """:func:`checkpoint_payload`, written atomically."""
-    payload = checkpoint_payload(model, extra)
     buf = io.BytesIO()
-    torch.save(payload, buf)
+    torch.save(checkpoint_payload(model, extra), buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -150,21 +149,13 @@ class StageCheckpoint:
             torch.set_rng_state(st["rng"])
         return int(st["epoch"]) + 1
 
-    def done(self) -> bool:
-        st = self.load()
-        return bool(st and st.get("done"))
-
     def save(self, epoch: int, model, opt, res, done: bool = False) -> None:
-        payload = {"state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
-                   "metadata": model.metadata() if hasattr(model, "metadata") else {},
-                   "optimizer": None if opt is None else opt.state_dict(), "epoch": int(epoch),
-                   "history": [[float(v) for v in h] for h in res.history],
-                   "best_mse": [float(v) for v in res.best_mse], "best_epoch": [int(v) for v in res.best_epoch],
-                   "best_state": res.best_state, "done": bool(done), "rng": torch.get_rng_state(),
-                   "model_history": [[float(v) for v in h] for h in res.model_history]}
-        buf = io.BytesIO()
-        torch.save(payload, buf)
-        atomic_write_bytes(self.path, buf.getvalue())
+        save_checkpoint(self.path, model, {
+            "optimizer": None if opt is None else opt.state_dict(), "epoch": int(epoch),
+            "history": [[float(v) for v in h] for h in res.history],
+            "best_mse": [float(v) for v in res.best_mse], "best_epoch": [int(v) for v in res.best_epoch],
+            "best_state": res.best_state, "done": bool(done), "rng": torch.get_rng_state(),
+            "model_history": [[float(v) for v in h] for h in res.model_history]})
 
     def after_epoch(self, epoch: int, model, opt, res) -> None:
         if self.every > 0 and (epoch + 1) % self.every == 0:
