@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib
 import io
 import json
 import logging
@@ -108,41 +107,28 @@ def load_models(run_dir: str | Path, need_predictor: bool = False):
 def build_trajectory(spec) -> Trajectory:
     """A trajectory from a registry name, a config section or a trajectory object.
 
-    A config section (a run's ``trajectory``) names its class with ``_target_``: a class
-    in the registry (:mod:`mobile_nn.trajectories`) is used directly, a Trajectory class
-    in another ``mobile_nn`` module is imported; the other keys are its parameters. A
-    section with ``name`` instead is looked up in the registry by that name.
+    A config section (a run's ``trajectory``) names a class of the registry
+    (:mod:`mobile_nn.trajectories`; nothing else is imported) by its path in ``_target_``
+    or by its registry name in ``name``; the other keys are its parameters.
     """
     if isinstance(spec, Trajectory):
         return spec
     if isinstance(spec, str):
-        return _trajectories.get(spec)
+        spec = {"name": spec}
     if not isinstance(spec, dict):
         raise ValueError(f"trajectory must be a name, a config mapping or a Trajectory, got {type(spec).__name__}")
     params = {k: v for k, v in spec.items() if not str(k).startswith("_")}
     target = spec.get("_target_")
-    if target is None:
-        name = params.pop("name", None)
-        if name is None:
-            raise ValueError("a trajectory mapping needs '_target_' (a class path) or 'name' (a registry name)")
-        return _trajectories.get(name, **params)
-    by_path = {f"{c.__module__}.{c.__qualname__}": c for c in TRAJECTORIES.values()}
-    cls = by_path.get(target)
-    if cls is None:
-        mod, _, attr = str(target).rpartition(".")
-        if not mod.startswith("mobile_nn."):
-            raise ValueError(f"trajectory class {target!r} is not in the registry ({', '.join(_trajectories.names())}); "
-                             "pass trajectory= to load_policy")
-        try:
-            cls = getattr(importlib.import_module(mod), attr)
-        except (ImportError, AttributeError):
-            raise ValueError(f"trajectory class {target!r} not found; known: {', '.join(_trajectories.names())}") from None
-        if not (isinstance(cls, type) and issubclass(cls, Trajectory)):
-            raise ValueError(f"{target!r} is not a Trajectory class")
-    try:
-        return cls(**params)
-    except TypeError as e:
-        raise ValueError(f"trajectory {target}: {e}") from None
+    if target is not None:
+        by_path = {f"{c.__module__}.{c.__qualname__}": n for n, c in TRAJECTORIES.items()}
+        if target not in by_path:
+            raise ValueError(f"trajectory class {target!r} is not in the registry "
+                             f"({', '.join(_trajectories.names())}); pass trajectory= to load_policy")
+        return _trajectories.get(by_path[target], **params)
+    name = params.pop("name", None)
+    if name is None:
+        raise ValueError("a trajectory mapping needs '_target_' (a class path) or 'name' (a registry name)")
+    return _trajectories.get(name, **params)
 
 
 # ---------------------------------------------------------------------------- the policy
@@ -257,7 +243,8 @@ class Policy:
         """A finite copy of ``x`` (the caller may reuse its buffer; the policy keeps the last
         pose) of shape (3,) (``dims`` (1,)), (B, 3) (``dims`` (2,)) or either."""
         try:
-            q = x.detach().to(self.dtype, copy=True) if isinstance(x, torch.Tensor) else torch.tensor(x, dtype=self.dtype)
+            q = (x.detach().to(self.dtype, copy=True) if isinstance(x, torch.Tensor)
+                 else torch.tensor(x, dtype=self.dtype))
         except (TypeError, ValueError, RuntimeError):
             raise ValueError(f"{what} must be numbers, got {type(x).__name__}") from None
         if q.dim() not in dims or q.shape[-1] != 3:

@@ -40,10 +40,13 @@ def names() -> list[str]:
 
 
 def get(name: str, **params) -> "Trajectory":
-    """Build a registered trajectory; unknown names give a one-line error."""
+    """Build a registered trajectory; an unknown name or parameter gives a one-line error."""
     if name not in TRAJECTORIES:
         raise ValueError(f"unknown trajectory {name!r}; known: {', '.join(names())}")
-    return TRAJECTORIES[name](**params)
+    try:
+        return TRAJECTORIES[name](**params)
+    except TypeError as e:
+        raise ValueError(f"trajectory {name}: {e}") from None
 
 
 @dataclass(frozen=True)
