@@ -95,28 +95,31 @@ class Trajectory:
     q0: Sequence[float] | None = None
     difference: str = "forward"
     name: ClassVar[str] = "base"
+    #: the parameters that must be > 0 (sizes, speeds)
+    positive: ClassVar[tuple[str, ...]] = ()
 
     def __post_init__(self):
-        # types first, for every subclass: a number where the default is a number, a list
-        # where it is a list (so the checks below raise ValueError naming the key, never
-        # a TypeError from arithmetic on a string)
+        # every parameter of every subclass is checked against its default: a number where
+        # that is a number, as many numbers where it is a list of numbers, a list where it
+        # is another list (a ValueError naming the key, never a TypeError from arithmetic)
         for f in fields(self):
-            v, d = getattr(self, f.name), f.default
-            if f.name == "period" or (v is None and (d is None or f.name == "q0")):
+            v, d = getattr(self, f.name), (0.0,) * 3 if f.name == "q0" else f.default
+            if f.name == "period" or (v is None and (f.default is None or f.name == "q0")):
                 continue  # period: checked below; q0 = null: start on the reference
-            if isinstance(d, (int, float)) and not isinstance(d, bool):
+            if is_real(d):
                 # sizes in m, speeds in m/s, angles in rad: beyond 1e9 the samples overflow
-                if not (is_real(v) and abs(v) <= 1e9):
-                    raise ValueError(f"trajectory.{f.name} must be a finite number (|value| <= 1e9), got {v!r}")
-            elif (isinstance(d, (tuple, list)) or f.name == "q0") and not is_list(v):
+                if not (is_real(v) and abs(v) <= 1e9 and (v > 0 or f.name not in self.positive)):
+                    sign = "positive " if f.name in self.positive else ""
+                    raise ValueError(f"trajectory.{f.name} must be a {sign}finite number (|value| <= 1e9), got {v!r}")
+            elif reals(d) and not reals(v, len(d)):
+                raise ValueError(f"trajectory.{f.name} must be {len(d)} finite numbers, got {v!r}")
+            elif isinstance(d, (tuple, list)) and not is_list(v):
                 raise ValueError(f"trajectory.{f.name} must be a list, got {v!r}")
         if not (is_real(self.period) and 0 < self.period <= 1e9):
             raise ValueError(f"trajectory.period must be a positive finite number of seconds (<= 1e9), "
                              f"got {self.period!r}")
         if not (isinstance(self.difference, str) and self.difference in ("forward", "backward")):
             raise ValueError(f"trajectory.difference must be 'forward' or 'backward', got {self.difference!r}")
-        if self.q0 is not None and not reals(self.q0, 3):
-            raise ValueError(f"trajectory.q0 must be three finite numbers [x, y, theta], got {self.q0!r}")
 
     def position(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
@@ -164,27 +167,12 @@ class Lemniscate(Trajectory):
     amplitude_y: float = 1.0
     centre: Sequence[float] = (0.75, 0.0)
     q0: Sequence[float] | None = (0.75, -0.1, math.pi / 2)
-
-    def __post_init__(self):
-        super().__post_init__()
-        _positive("amplitude_x", self.amplitude_x)
-        _positive("amplitude_y", self.amplitude_y)
-        _finite_pair("centre", self.centre)
+    positive: ClassVar = ("amplitude_x", "amplitude_y")
 
     def position(self, t):
         w = 2.0 * math.pi / self.period
         return (self.centre[0] + self.amplitude_x * np.sin(w * t),
                 self.centre[1] + self.amplitude_y * np.sin(2.0 * w * t))
-
-
-def _finite_pair(name, v):
-    if not reals(v, 2):
-        raise ValueError(f"trajectory.{name} must be two finite numbers, got {v!r}")
-
-
-def _positive(name, v):
-    if not (is_real(v) and v > 0):
-        raise ValueError(f"trajectory.{name} must be a positive finite number, got {v!r}")
 
 
 @register("circle")
@@ -198,11 +186,10 @@ class Circle(Trajectory):
     centre: Sequence[float] = (0.75, 0.0)
     direction: int = 1
     phase: float = 0.0
+    positive: ClassVar = ("radius",)
 
     def __post_init__(self):
         super().__post_init__()
-        _positive("radius", self.radius)
-        _finite_pair("centre", self.centre)
         if self.direction not in (1, -1):
             raise ValueError(f"trajectory.direction must be 1 or -1, got {self.direction!r}")
 
@@ -221,12 +208,7 @@ class Figure8(Trajectory):
     amplitude: float = 0.9
     scale_y: float = 1.6
     centre: Sequence[float] = (0.75, 0.0)
-
-    def __post_init__(self):
-        super().__post_init__()
-        _positive("amplitude", self.amplitude)
-        _positive("scale_y", self.scale_y)
-        _finite_pair("centre", self.centre)
+    positive: ClassVar = ("amplitude", "scale_y")
 
     def position(self, t):
         w = 2.0 * math.pi / self.period
@@ -243,12 +225,7 @@ class Sinusoid(Trajectory):
     amplitude: float = 0.5
     speed: float = 0.19
     start: Sequence[float] = (-0.2, 0.0)
-
-    def __post_init__(self):
-        super().__post_init__()
-        _positive("amplitude", self.amplitude)
-        _positive("speed", self.speed)
-        _finite_pair("start", self.start)
+    positive: ClassVar = ("amplitude", "speed")
 
     def position(self, t):
         return (self.start[0] + self.speed * t,
@@ -265,11 +242,7 @@ class Line(Trajectory):
     start: Sequence[float] = (-0.2, -0.8)
     heading: float = 0.7
     speed: float = 0.25
-
-    def __post_init__(self):
-        super().__post_init__()
-        _positive("speed", self.speed)
-        _finite_pair("start", self.start)
+    positive: ClassVar = ("speed",)
 
     def position(self, t):
         return (self.start[0] + self.speed * t * math.cos(self.heading),
@@ -287,24 +260,19 @@ class RoundedSquare(Trajectory):
     side: float = 1.6
     corner_radius: float = 0.3
     centre: Sequence[float] = (0.75, 0.0)
+    positive: ClassVar = ("side", "corner_radius")
 
     def __post_init__(self):
         super().__post_init__()
-        _positive("side", self.side)
-        _positive("corner_radius", self.corner_radius)
-        _finite_pair("centre", self.centre)
         if 2 * self.corner_radius > self.side:
             raise ValueError(f"trajectory.corner_radius must be at most side/2, got {self.corner_radius!r}")
 
     def position(self, t):
         r, h = self.corner_radius, 0.5 * self.side
         straight = self.side - 2 * r
-        arc = 0.5 * math.pi * r
-        per = 4 * (straight + arc)
-        s = np.mod(np.asarray(t) * per / self.period + 0.5 * straight, per)  # start mid-bottom
-        x = np.empty_like(s)
-        y = np.empty_like(s)
-        seg = straight + arc
+        seg = straight + 0.5 * math.pi * r  # one side: its straight part and the corner after it
+        s = np.mod(np.asarray(t) * (4 * seg) / self.period + 0.5 * straight, 4 * seg)  # start mid-bottom
+        x, y = np.empty_like(s), np.empty_like(s)
         for i in range(4):
             # side i runs along direction phi = i * pi/2 starting after corner i-1
             phi = i * 0.5 * math.pi
@@ -314,13 +282,10 @@ class RoundedSquare(Trajectory):
             m = (s >= i * seg) & (s < (i + 1) * seg)
             si = s[m] - i * seg
             on_line = si < straight
-            px = np.where(on_line, p0[0] + si * d[0], 0.0)
-            py = np.where(on_line, p0[1] + si * d[1], 0.0)
             c = p0 + straight * d + r * n  # centre of the corner after side i
             a = (si - straight) / r - 0.5 * math.pi + phi
-            px = np.where(on_line, px, c[0] + r * np.cos(a))
-            py = np.where(on_line, py, c[1] + r * np.sin(a))
-            x[m], y[m] = px, py
+            x[m] = np.where(on_line, p0[0] + si * d[0], c[0] + r * np.cos(a))
+            y[m] = np.where(on_line, p0[1] + si * d[1], c[1] + r * np.sin(a))
         return self.centre[0] + x, self.centre[1] + y
 
 
@@ -334,6 +299,7 @@ class Waypoints(Trajectory):
     points: Sequence[Sequence[float]] = ((0.0, -0.8), (0.8, -0.4), (1.4, 0.4), (0.6, 0.9), (0.0, 0.3))
     speed: float = 0.25
     period: float | None = None
+    positive: ClassVar = ("speed",)
 
     def __post_init__(self):
         # checked before the base class: the period of null comes from the spline's length
@@ -343,9 +309,8 @@ class Waypoints(Trajectory):
         arr = np.asarray([list(p) for p in self.points], dtype=np.float64)
         if (np.hypot(*np.diff(arr, axis=0).T) < 1e-9).any():
             raise ValueError("trajectory.points has repeated consecutive points")
-        _positive("speed", self.speed)
-        if self.period is not None:
-            _positive("period", self.period)
+        if not (is_real(self.speed) and self.speed > 0):
+            raise ValueError(f"trajectory.speed must be a positive finite number, got {self.speed!r}")
         s_tab, xy_tab = self._table()
         if self.period is None:
             object.__setattr__(self, "period", float(s_tab[-1] / self.speed))
