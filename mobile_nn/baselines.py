@@ -195,11 +195,8 @@ class NMPC(TrackingController):
                     math.sqrt(w["w_u"]) * (u - u_ff[:, j]),
                     math.sqrt(w["w_du"]) * ((u - u_ff[:, j]) - d_prev)]
             d_prev = u - u_ff[:, j]
-        r = ca.vertcat(*res)
-        x = ca.vec(U)
-        J = ca.sumsqr(r)
-        P = ca.vertcat(q0, ca.vec(q_ref), ca.vec(u_ff), d_last)
-        nlp = {"x": x, "p": P, "f": J}
+        r, x, P = ca.vertcat(*res), ca.vec(U), ca.vertcat(q0, ca.vec(q_ref), ca.vec(u_ff), d_last)
+        nlp = {"x": x, "p": P, "f": ca.sumsqr(r)}
         if self.solver_name == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes",
                     "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol,
@@ -207,20 +204,16 @@ class NMPC(TrackingController):
             self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
         else:
             qp = self.solver_name.split("_", 1)[1]
-            qp_opts = {"qpoases": {"printLevel": "none"},
-                       "osqp": {"osqp": {"verbose": False}},
-                       "qrqp": {"print_iter": False, "print_header": False,
-                                "print_info": False}}[qp]
-            qp_opts["error_on_fail"] = False
-            opts = {"qpsol": qp, "qpsol_options": qp_opts, "print_header": False,
-                    "print_iteration": False, "print_status": False, "print_time": False,
-                    "max_iter": self.max_iter, "error_on_fail": False}
+            qp_opts = {"qpoases": {"printLevel": "none"}, "osqp": {"osqp": {"verbose": False}},
+                       "qrqp": {"print_iter": False, "print_header": False, "print_info": False}}[qp]
             # The QP needs a positive definite Hessian: the exact one (nonconvex cost) has
             # its negative eigenvalues reflected; a longer backtracking line search (20
             # instead of 3 trials) keeps the full SQP step from running off when few
             # bounds are active. Both settings were needed for a near-zero failure rate.
-            opts["convexify_strategy"] = "eigen-reflect"
-            opts["max_iter_ls"] = 20
+            opts = {"qpsol": qp, "qpsol_options": {**qp_opts, "error_on_fail": False}, "print_header": False,
+                    "print_iteration": False, "print_status": False, "print_time": False,
+                    "max_iter": self.max_iter, "error_on_fail": False,
+                    "convexify_strategy": "eigen-reflect", "max_iter_ls": 20}
             if self.hessian == "gauss-newton":
                 # 2 Jr^T Jr: positive semi-definite by construction
                 lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 0)
@@ -230,8 +223,7 @@ class NMPC(TrackingController):
                     ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
             self._solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
         bound = math.inf if self.v_max is None else self.v_max
-        self._lbx = np.full(2 * H, -bound)
-        self._ubx = np.full(2 * H, bound)
+        self._lbx, self._ubx = np.full(2 * H, -bound), np.full(2 * H, bound)
 
     # -- interface ---------------------------------------------------------------------
     def reset(self, q0: torch.Tensor, ref: Reference) -> None:
