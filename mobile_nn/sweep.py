@@ -13,7 +13,6 @@ job, and the end-of-sweep summary.
 from __future__ import annotations
 
 import json
-import logging
 import math
 import re
 from pathlib import Path
@@ -26,8 +25,6 @@ from .checkpoint import atomic_write_bytes, write_json
 
 __all__ = ["objective_value", "file_stamp", "record_failure", "collect_rows", "write_summary",
            "SweepSummary"]
-
-log = logging.getLogger(__name__)
 
 DEFAULT_OBJECTIVE = "tracking.mse"
 SUMMARY_METRICS = ("tracking.mse", "tracking.position_rmse")
@@ -213,7 +210,9 @@ def write_summary(sweep_dir: str | Path, rows: list[dict], objective: str = DEFA
 
 class SweepSummary(Callback):
     """Hydra callback: at the end of a multirun, write ``summary.json`` and ``summary.md``
-    into the sweep directory, listing every job with its objective, best first.
+    into the sweep directory, listing every job with its objective, best first, and print
+    the best job and the summary's path. (Also keeps Optuna's info messages off the console
+    unless ``hydra.verbose`` is set.)
 
     ``metrics``: the metrics.json keys to show per job (besides the objective).
     """
@@ -224,6 +223,12 @@ class SweepSummary(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         self.sweep_dir = self._sweep_dir(config)
+        if "optuna" in str(OmegaConf.select(config, "hydra.sweeper._target_")) and not config.hydra.verbose:
+            import optuna  # its own (coloured) console handler; only warnings, through Hydra's logging
+
+            optuna.logging.set_verbosity(optuna.logging.WARNING)
+            optuna.logging.disable_default_handler()
+            optuna.logging.enable_propagation()
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = self._sweep_dir(config)
@@ -236,11 +241,16 @@ class SweepSummary(Callback):
         rows = collect_rows(sweep_dir, objective, self.metrics, maximize=maximize)
         json_path, md_path = write_summary(sweep_dir, rows, objective, self.metrics, maximize=maximize)
         n_ok = sum(r["objective"] is not None for r in rows)
+        # printed, not logged: the console summary of the sweep, after every job's own line
+        lines = [f"sweep: {n_ok}/{len(rows)} jobs with an objective ({objective}, "
+                 f"{'maximised' if maximize else 'minimised'})"]
         if rows and rows[0]["objective"] is not None:
-            log.info(f"Sweep summary: {n_ok}/{len(rows)} jobs with an objective; best {rows[0]['job']} "
-                     f"({objective} = {rows[0]['objective']:.6g}); see {md_path}")
-        else:
-            log.warning(f"Sweep summary: none of the {len(rows)} jobs produced an objective; see {md_path}")
+            best = rows[0]
+            shown = [o for o in best["overrides"] if o.lower() not in best["job"].lower()]  # e.g. trial_3's
+            lines.append(f"best: {best['job']} with {objective} = {best['objective']:.6g}"
+                         + (f" ({' '.join(shown)})" if shown else ""))
+        lines.append(f"summary: {md_path} (rows: {json_path.name})")
+        print("\n".join(lines), flush=True)
 
     @staticmethod
     def _sweep_dir(config: DictConfig) -> str:

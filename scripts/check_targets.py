@@ -61,7 +61,7 @@ def main(argv=None) -> int:
         f = m["tracking.final_period_position_rmse"]
         row("lemniscate, 3 periods, adapt: final-period position RMSE < 0.005 m", f"{f:.4f} m "
             f"(per period {[round(x, 4) for x in m['tracking.per_period_position_rmse']]})", f < 0.005,
-            f"python scripts/evaluate.py run=<train run> scenario.periods=3 controller.adapt=true")
+            "python scripts/evaluate.py run=<train run> scenario.periods=3 controller.adapt=true")
     if "mismatch" in only:
         _run("train.py", base, f"seed={a.seeds[0]}")
         m = _run("evaluate.py", out / "eval_mismatch_adapt", f"run={base}", "scenario=mismatch",

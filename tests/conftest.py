@@ -24,6 +24,9 @@ def smoke_run(tmp_path_factory) -> Path:
         proc = run_train(run_dir, "experiment=smoke")
         assert proc.returncode == 0, f"smoke run failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
         assert (run_dir / "metrics.json").is_file()
+        # beside the run dir, for test_console's look at what the run printed
+        (run_dir.parent / "stdout.txt").write_text(proc.stdout)
+        (run_dir.parent / "stderr.txt").write_text(proc.stderr)
     return once_per_session(tmp_path_factory, "smoke", make)
 
 

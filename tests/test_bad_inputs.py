@@ -36,6 +36,14 @@ ROWS = [
     ("train", "trajectory=foo", "trajectory", False),
     ("train", "foo=1", "foo", CLI),
     ("train", "controller.foo=1", "controller.foo", False),
+    # unknown options of Hydra's own groups (its plugins' options count as known)
+    ("train", "hydra/launcher=nope", "hydra/launcher", CLI),
+    ("train", "hydra/sweeper=nope", "hydra/sweeper", False),
+    ("train", "hydra/callbacks=nope", "hydra/callbacks", False),
+    ("train", "-m hydra/callbacks=nope", "hydra/callbacks", CLI),  # a sweep too
+    ("train", "hydra/sweeper/sampler=nope", "hydra/sweeper/sampler", False),
+    ("train", "hydra/nope=basic", "hydra/nope", False),
+    ("evaluate", "hydra/launcher=nope", "hydra/launcher", False),
     # non-positive / wrong-typed / non-finite numbers
     ("train", "robot.Ts=0", "robot.Ts", CLI),
     ("train", "robot.L=-0.3", "robot.L", False),
@@ -174,6 +182,11 @@ def _one_line(msg: str) -> str:
     assert msg.strip(), "empty error message"
     assert "\n" not in msg.strip(), f"message spans several lines:\n{msg}"
     return msg
+
+
+def test_options_of_hydra_groups_that_exist_pass():
+    check_group_overrides(["hydra/launcher=basic", "hydra/launcher=joblib", "hydra/sweeper=basic",
+                           "hydra/callbacks=summary", "hydra/callbacks=null", "hydra/job_logging=disabled"])
 
 
 # ---------------------------------------------------------------- in process (every row)

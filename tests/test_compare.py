@@ -49,6 +49,13 @@ def test_compare_writes_rows_for_every_pair(smoke_run, tmp_path):
     assert len(runs) == 4 * 2 * 2
     assert "| paper_lemniscate | kanayama |" in (out / "comparison.md").read_text()
     assert (out / "figures" / "compare_paper_lemniscate.png").stat().st_size > 10_000
+    # the console summary: per scenario the controllers best first, then where the tables are
+    lines = [ln.strip() for ln in proc.stdout.splitlines() if ln.strip()]
+    for s in ("paper_lemniscate", "lemniscate_noise"):
+        ranked = sorted((r for r in rows if r["scenario"] == s), key=lambda r: r["tracking_mse_mean"])
+        assert f"{s}  " + ", ".join(f"{r['controller']} {r['tracking_mse_mean']:.2e}" for r in ranked) in lines
+    assert any(ln.startswith("tables: ") and str(out / "comparison.md") in ln for ln in lines)
+    assert lines[-1] == f"output dir: {out}" and len(lines) <= 12
 
 
 @pytest.mark.parametrize("args, key", [

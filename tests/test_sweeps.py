@@ -111,7 +111,7 @@ def hparams_by_run(sweep_dir: Path) -> dict[str, dict]:
 # ---------------------------------------------------------------- subprocess sweeps
 def test_grid_sweep_job_dirs_tensorboard_and_summary(tmp_path):
     sd = tmp_path / "grid"
-    sweep(sd, *SMOKE, "controller.lr=0.01,0.05", "predictor.hidden=6,8", "hydra/callbacks=summary")
+    proc = sweep(sd, *SMOKE, "controller.lr=0.01,0.05", "predictor.hidden=6,8", "hydra/callbacks=summary")
     jobs = job_dirs(sd)
     assert len(jobs) == 4
     grid = set()
@@ -140,6 +140,12 @@ def test_grid_sweep_job_dirs_tensorboard_and_summary(tmp_path):
         assert r["status"] == "ok"
         assert r["objective"] == pytest.approx(m["tracking.mse"])
         assert r["tracking.position_rmse"] == pytest.approx(m["tracking.position_rmse"])
+    # the console: one line per job, then the summary's best job and path
+    lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
+    assert sorted(ln.split(":")[0] for ln in lines if ln.startswith("job ")) == sorted(f"job {j.name}" for j in jobs)
+    assert lines[-3].startswith("sweep: 4/4 jobs with an objective")
+    assert lines[-2] == f"best: {rows[0]['job']} with tracking.mse = {rows[0]['objective']:.6g}"
+    assert lines[-1].startswith(f"summary: {sd / 'summary.md'}")
 
 
 def test_failed_job_is_recorded_and_the_sweep_completes(tmp_path):
@@ -163,6 +169,7 @@ def test_joblib_launcher(tmp_path):
     sd = tmp_path / "joblib"
     proc = sweep(sd, *SMOKE, "seed=0,1", "hydra/launcher=joblib", "hydra/callbacks=summary")
     assert "Joblib.Parallel(n_jobs=2" in proc.stdout + proc.stderr  # the project preset's default
+    assert "Warning" not in proc.stderr, proc.stderr  # not Hydra's about the preset's name (nor any other)
     jobs = job_dirs(sd)
     assert len(jobs) == 2 and all(metrics(j)["status"] == "ok" for j in jobs)
     assert metrics(jobs[0])["tracking.mse"] != metrics(jobs[1])["tracking.mse"]  # really two seeds
@@ -184,7 +191,9 @@ def test_submitit_local_launcher(tmp_path):
 @needs_optuna
 def test_optuna_search(tmp_path):
     sd = tmp_path / "optuna"
-    sweep(sd, *SMOKE, OPTUNA, "hydra.sweeper.n_trials=2")  # the preset enables the summary itself
+    proc = sweep(sd, *SMOKE, OPTUNA, "hydra.sweeper.n_trials=2")  # the preset enables the summary itself
+    assert "\x1b[" not in proc.stdout + proc.stderr  # Optuna's coloured console handler is off
+    assert proc.stdout.splitlines()[-2].startswith("best: trial_")
     jobs = job_dirs(sd)
     assert [j.name for j in jobs] == ["trial_0", "trial_1"]
     params = OmegaConf.load(REPO / "conf" / "hparams_search" / "optuna.yaml").hydra.sweeper.params
