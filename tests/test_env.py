@@ -20,7 +20,9 @@ if str(REPO) not in sys.path:
 
 import mobile_nn.envs  # noqa: E402,F401  (registers the id)
 from gymnasium.utils.env_checker import check_env  # noqa: E402
-from mobile_nn.envs import ENV_ID, OBSERVATION, UnicycleTrackingEnv, UnicycleTrackingVecEnv  # noqa: E402
+from mobile_nn.envs import (ENV_ID, OBSERVATION, RENDER_MODES, UnicycleTrackingEnv,  # noqa: E402
+                            UnicycleTrackingVecEnv)
+from mobile_nn.envs import tracking as env_module  # noqa: E402
 from mobile_nn.policy import load_policy  # noqa: E402
 from mobile_nn.robot import Unicycle, robot_frame_error, wrap_angle  # noqa: E402
 from mobile_nn.scenarios import Scenario  # noqa: E402
@@ -256,11 +258,25 @@ def test_scenario_config_mapping_is_accepted():
     ({"start_noise": [0.1, 0.1, -0.1]}, "start_noise"),
     ({"periods": 0}, "periods"),
     ({"trajectory": "no_such_curve"}, "unknown trajectory"),
-    ({"render_mode": "human"}, "render_mode"),
+    ({"render_mode": "rgb"}, "render_mode"),
+    ({"render_mode": "ansi"}, "render_mode"),
+    ({"normalize_actions": "yes"}, "normalize_actions"),
+    ({"normalize_actions": 1}, "normalize_actions"),
+    ({"normalize_actions": None}, "normalize_actions"),
 ])
 def test_bad_arguments(kwargs, msg):
     with pytest.raises(ValueError, match=msg):
         UnicycleTrackingEnv(**kwargs)
+    with pytest.raises(ValueError, match=msg):
+        UnicycleTrackingVecEnv(num_envs=2, **kwargs)
+
+
+def test_bad_render_mode_through_make_is_one_line():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gymnasium's own "not in the possible render_modes"
+        with pytest.raises(ValueError, match="render_mode 'rgb' is not supported") as e:
+            gymnasium.make(ENV_ID, render_mode="rgb")
+    assert "\n" not in str(e.value)
 
 
 def test_other_trajectory_by_name_and_mapping():
@@ -420,3 +436,142 @@ def test_vector_env_equals_single_envs_for_the_same_seeds(scenario):
     np.testing.assert_array_equal(o_list[1], singles[0].reset(seed=s)[0])
     with pytest.raises(ValueError, match="seeds"):
         venv.reset(seed=[1, 2])
+
+
+# ---------------------------------------------------------------- options RL libraries need
+def _frame_ok(frame):
+    assert isinstance(frame, np.ndarray) and frame.dtype == np.uint8
+    assert frame.ndim == 3 and frame.shape[2] == 3 and min(frame.shape[:2]) >= 100
+    assert frame.std() > 0  # something was drawn
+
+
+def test_render_rgb_array():
+    env = UnicycleTrackingEnv(render_mode="rgb_array")
+    assert env.metadata["render_modes"] == list(RENDER_MODES) and env.render_mode == "rgb_array"
+    with pytest.raises(RuntimeError, match="reset"):
+        env.render()
+    env.reset(seed=0)
+    first = env.render()
+    _frame_ok(first)
+    for _ in range(15):
+        env.step(np.array([1.0, 0.6], dtype=np.float32))
+    frame = env.render()
+    _frame_ok(frame)
+    assert frame.shape == first.shape and not np.array_equal(frame, first)  # the robot moved
+    env.close()
+    assert UnicycleTrackingEnv().render() is None  # no render_mode: nothing
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(UnicycleTrackingEnv(render_mode="rgb_array"), skip_render_check=False)
+    made = gymnasium.make(ENV_ID, render_mode="rgb_array")
+    made.reset(seed=0)
+    assert made.render().shape == first.shape
+
+
+def test_vector_env_renders_all_robots_in_one_frame():
+    venv = gymnasium.make_vec(ENV_ID, num_envs=3, render_mode="rgb_array", start_noise=[0.1, 0.1, 0.2])
+    assert venv.render_mode == "rgb_array" and "rgb_array" in venv.metadata["render_modes"]
+    venv.reset(seed=0)
+    for _ in range(venv.n_steps + 3):  # across the autoreset: the reset robots' trails restart
+        venv.step(np.full((3, 2), 0.5, dtype=np.float32))
+    frame = venv.render()
+    _frame_ok(frame)
+    single = UnicycleTrackingEnv(render_mode="rgb_array")
+    single.reset(seed=0)
+    assert frame.shape == single.render().shape
+    assert [len(t) for t in venv.unwrapped._trails] == [3, 3, 3]
+    venv.close()
+
+
+def test_render_human_draws_in_a_window(monkeypatch):
+    import matplotlib.pyplot as plt
+
+    monkeypatch.setattr(env_module, "_window_pyplot", lambda: plt)  # Agg stands in for a GUI backend
+    env = UnicycleTrackingEnv(render_mode="human", periods=0.05)
+    env.reset(seed=0)
+    assert env.render() is None
+    env.step(np.array([0.5, 0.5], dtype=np.float32))  # human mode draws on every step
+    fig = env._renderer.fig
+    assert plt.fignum_exists(fig.number)
+    np.testing.assert_allclose(env._renderer.trails[0].get_xydata()[-1], env.pose[:2].numpy())
+    env.close()
+    assert not plt.fignum_exists(fig.number)
+
+
+def test_render_human_without_a_display_warns_and_does_not_crash(monkeypatch):
+    monkeypatch.setattr(env_module, "_window_pyplot", lambda: None)
+    env = UnicycleTrackingEnv(render_mode="human")
+    with pytest.warns(UserWarning, match="rgb_array"):
+        env.reset(seed=0)
+    _, r, *_ = env.step(np.array([0.5, 0.5], dtype=np.float32))
+    assert env.render() is None and math.isfinite(r)
+    env.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="headless detection is X11/Wayland's")
+def test_no_window_backend_without_a_display(monkeypatch):
+    import matplotlib
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    before = matplotlib.get_backend()
+    if before.lower() != "agg":
+        pytest.skip(f"pyplot already runs on {before}")
+    assert env_module._window_pyplot() is None
+    assert matplotlib.get_backend() == before
+
+
+@pytest.mark.parametrize("v_max", [2.0, 1.5])
+def test_normalized_actions_give_the_same_wheel_speeds(v_max):
+    sc = {"v_max": 1.2, "mismatch": {"L": 0.05}}  # saturation after the scaling
+    raw = UnicycleTrackingEnv(v_max=v_max, scenario=sc)
+    norm = UnicycleTrackingEnv(v_max=v_max, scenario=sc, normalize_actions=True)
+    assert float(raw.action_space.high[0]) == v_max
+    np.testing.assert_array_equal(norm.action_space.low, [-1, -1])
+    np.testing.assert_array_equal(norm.action_space.high, [1, 1])
+    raw.reset(seed=0)
+    norm.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        a = (rng.integers(-10, 11, 2) / 8).astype(np.float32)  # multiples of 1/8: a * v_max is exact
+        _, r1, _, _, i1 = raw.step(a * np.float32(v_max))
+        _, r2, _, _, i2 = norm.step(a)
+        for key in ("command", "applied", "pose"):
+            np.testing.assert_array_equal(i1[key], i2[key], err_msg=key)
+        assert r1 == r2
+    np.testing.assert_array_equal(norm.step(np.array([3.0, -3.0], np.float32))[4]["command"], [v_max, -v_max])
+    venv = UnicycleTrackingVecEnv(num_envs=2, v_max=v_max, normalize_actions=True)
+    np.testing.assert_array_equal(venv.single_action_space.high, [1, 1])
+    venv.reset(seed=0)
+    raw.reset(seed=0)
+    a = np.array([[0.5, -0.25], [1.0, 0.75]], dtype=np.float32)
+    info = venv.step(a)[4]
+    np.testing.assert_array_equal(info["command"][0], raw.step(a[0] * np.float32(v_max))[4]["command"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(norm, skip_render_check=True)
+
+
+def test_max_episode_steps_is_registered():
+    default = UnicycleTrackingEnv()
+    env = gymnasium.make(ENV_ID)
+    assert env.spec.max_episode_steps == default.n_steps == gymnasium.spec(ENV_ID).max_episode_steps
+    total, n = episode(env, zero_action)
+    assert n == default.n_steps
+    assert gymnasium.make_vec(ENV_ID, num_envs=2).n_steps == default.n_steps
+
+
+def test_max_episode_steps_caps_longer_episodes_alike_in_make_and_make_vec():
+    """The registered limit is gymnasium.make's TimeLimit: a longer episode needs it raised."""
+    long = UnicycleTrackingEnv(periods=2).n_steps
+    limit = gymnasium.spec(ENV_ID).max_episode_steps
+    assert long > limit
+    assert episode(gymnasium.make(ENV_ID, periods=2), zero_action)[1] == limit
+    assert gymnasium.make_vec(ENV_ID, num_envs=2, periods=2).n_steps == limit
+    assert episode(gymnasium.make(ENV_ID, periods=2, max_episode_steps=long), zero_action)[1] == long
+    assert gymnasium.make_vec(ENV_ID, num_envs=2, periods=2, max_episode_steps=long).n_steps == long
+    assert gymnasium.make_vec(ENV_ID, num_envs=2, periods=2, max_episode_steps=-1).n_steps == long
+    assert UnicycleTrackingVecEnv(num_envs=2, periods=2).n_steps == long  # constructed directly: no limit
+    for bad in (0, 1.5, True, "100"):
+        with pytest.raises(ValueError, match="max_episode_steps"):
+            UnicycleTrackingVecEnv(num_envs=2, max_episode_steps=bad)

@@ -14,6 +14,10 @@ Importing this package registers ``mobile_nn/UnicycleTracking-v0``::
 
 ``gymnasium.make_vec("mobile_nn/UnicycleTracking-v0", num_envs=N)`` builds the batched
 :class:`UnicycleTrackingVecEnv` (torch-batched robots, one process).
+
+The registered ``max_episode_steps`` is :data:`DEFAULT_STEPS`, the episode of the defaults
+(one lemniscate period); an env with a longer episode (another trajectory, ``periods``,
+``Ts``) needs ``max_episode_steps=env.unwrapped.n_steps`` (or -1) passed to ``make``.
 """
 try:
     import gymnasium  # noqa: F401
@@ -22,13 +26,14 @@ except ImportError:  # pragma: no cover - depends on the installed extras
 
 from gymnasium.envs.registration import register, registry
 
-from .tracking import OBSERVATION, SCENARIO_KEYS, UnicycleTrackingEnv, UnicycleTrackingVecEnv, parse_scenario
+from .tracking import (DEFAULT_STEPS, OBSERVATION, RENDER_MODES, SCENARIO_KEYS, UnicycleTrackingEnv,
+                       UnicycleTrackingVecEnv, parse_scenario)
 
-__all__ = ["ENV_ID", "UnicycleTrackingEnv", "UnicycleTrackingVecEnv", "OBSERVATION", "SCENARIO_KEYS",
-           "parse_scenario"]
+__all__ = ["ENV_ID", "DEFAULT_STEPS", "RENDER_MODES", "UnicycleTrackingEnv", "UnicycleTrackingVecEnv",
+           "OBSERVATION", "SCENARIO_KEYS", "parse_scenario"]
 
 ENV_ID = "mobile_nn/UnicycleTracking-v0"
 
 if ENV_ID not in registry:
     register(id=ENV_ID, entry_point="mobile_nn.envs.tracking:UnicycleTrackingEnv",
-             vector_entry_point="mobile_nn.envs.tracking:UnicycleTrackingVecEnv")
+             vector_entry_point="mobile_nn.envs.tracking:UnicycleTrackingVecEnv", max_episode_steps=DEFAULT_STEPS)

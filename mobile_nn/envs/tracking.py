@@ -6,6 +6,7 @@ in the order of :func:`mobile_nn.evaluation.run_episode`. At sample k:
   measured pose   q_meas(k) = Actuation.measure(q(k))        (scenario.noise_std)
   observation     obs = [ex, ey, etheta, v_r, omega_r]       from q_meas(k)  (float32)
   command         u_cmd = action clipped to the action space [-v_max, v_max]^2
+                  (with normalize_actions: [-1, 1]^2, then times v_max)
   applied speeds  u = Actuation.apply(k, u_cmd)              (saturation scenario.v_max,
                   disturbance, wheel-scale mismatch, optional velocity-loop dynamics)
   true plant      q(k+1) = forward-Euler step of eq. 4 with L * (1 + scenario.mismatch.L)
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Mapping
 
 import gymnasium as gym
@@ -50,7 +52,13 @@ OBSERVATION = ("ex", "ey", "etheta", "v_r", "omega_r")
 SCENARIO_KEYS = tuple(f.name for f in dataclasses.fields(Scenario))
 SCENARIO_TARGET = "mobile_nn.scenarios.Scenario"
 DEFAULT_V_MAX = 2.0
+#: episode length of the defaults (one 10 s lemniscate period at Ts = 0.1 s), registered
+#: as the spec's ``max_episode_steps``
+DEFAULT_STEPS = 100
+RENDER_MODES = ("rgb_array", "human")
 _SEED_HIGH = 2 ** 62
+#: matplotlib's own fallback order for a backend that opens windows
+_GUI_BACKENDS = ("macosx", "qtagg", "gtk4agg", "gtk3agg", "tkagg", "wxagg")
 
 
 def _positive(name, v) -> float:
@@ -114,6 +122,79 @@ def _start_noise(v) -> np.ndarray:
     return np.asarray(vals, dtype=np.float64)
 
 
+def _window_pyplot():
+    """pyplot on a backend that can open a window, or None where none can (headless)."""
+    import matplotlib
+    import matplotlib.pyplot as plt
+    from matplotlib.backends import BackendFilter, backend_registry
+
+    if matplotlib.get_backend().lower() not in backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE):
+        return plt
+    for name in _GUI_BACKENDS:
+        try:
+            plt.switch_backend(name)
+            return plt
+        except ImportError:  # not installed, or no display to open it on
+            continue
+    return None
+
+
+class _Renderer:
+    """Matplotlib frames of the reference path, the robots' true trails and their bodies."""
+
+    def __init__(self, mode: str, core: "_Tracking", n: int, fps: float):
+        self.mode, self.fps, self.Ts, self.plt, self.fig = mode, fps, core.robot.Ts, None, None
+        self.ref = core.ref.q_ext[:, :2].numpy()
+        self.body = core.robot.L * np.array([[0.5, 0.0], [-0.3, 0.25], [-0.3, -0.25]])  # nose along the heading
+        if mode == "human":
+            self.plt = _window_pyplot()
+            if self.plt is None:
+                warnings.warn("render_mode='human': no matplotlib backend can open a window here (no display?); "
+                              "nothing will be shown. Use render_mode='rgb_array' for frames.", stacklevel=3)
+                return
+            self.fig = self.plt.figure("mobile_nn tracking", figsize=(5, 5))
+        else:  # off-screen Agg canvas, whatever pyplot's backend is
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+
+            self.fig = Figure(figsize=(4, 4), dpi=100)
+            FigureCanvasAgg(self.fig)
+        from matplotlib.patches import Polygon
+
+        ax = self.ax = self.fig.add_subplot()
+        ax.plot(*self.ref.T, "k--", lw=1)
+        self.target, = ax.plot([], [], "kx")  # q_r(k)
+        self.trails = [ax.plot([], [], lw=1.5)[0] for _ in range(n)]
+        self.bodies = [ax.add_patch(Polygon(self.body, color=t.get_color(), alpha=0.7)) for t in self.trails]
+        ax.set(aspect="equal", xlabel="x (m)", ylabel="y (m)", title="k")  # tight_layout leaves room for it
+        self.fig.tight_layout()
+
+    def draw(self, trails: list[np.ndarray], k) -> np.ndarray | None:
+        """Draw robot i's poses ``trails[i]`` (n_i, 3) up to sample ``k`` (one per robot)."""
+        if self.fig is None:
+            return None
+        k = np.atleast_1d(np.asarray(k))
+        self.target.set_data(self.ref[k, 0], self.ref[k, 1])
+        for line, patch, q in zip(self.trails, self.bodies, trails):
+            line.set_data(q[:, 0], q[:, 1])
+            c, s_ = math.cos(q[-1, 2]), math.sin(q[-1, 2])
+            patch.set_xy(self.body @ np.array([[c, s_], [-s_, c]]) + q[-1, :2])
+        pts = np.concatenate([self.ref] + [q[:, :2] for q in trails])
+        lo, hi = pts.min(0) - 0.3, pts.max(0) + 0.3  # the path's box, grown to keep a robot that drives off
+        self.ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), title=f"k = {k[0]}, t = {k[0] * self.Ts:.1f} s")
+        if self.mode == "human":
+            self.fig.canvas.draw_idle()
+            self.plt.pause(1.0 / self.fps)
+            return None
+        self.fig.canvas.draw()
+        return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+
+    def close(self) -> None:
+        if self.plt is not None and self.fig is not None:
+            self.plt.close(self.fig)
+        self.fig = None
+
+
 class _Tracking:
     """What both envs share: the reference, the plants, observation and reward (torch, batched).
 
@@ -122,7 +203,8 @@ class _Tracking:
     as a single env reset with the same seed, and one robot can reset without the others.
     """
 
-    def __init__(self, trajectory, scenario, Ts, L, periods, v_max, start_noise, dtype=torch.float64):
+    def __init__(self, trajectory, scenario, Ts, L, periods, v_max, start_noise, normalize_actions=False,
+                 max_episode_steps=None, dtype=torch.float64):
         raw_has_periods = isinstance(scenario, Scenario) or (isinstance(scenario, Mapping) and "periods" in scenario)
         self.scenario = parse_scenario(scenario)
         if periods is not None:
@@ -140,6 +222,10 @@ class _Tracking:
         self.v_max = _positive("v_max", v_max)
         self.start_noise = _start_noise(start_noise)
         self.n_steps = max(1, int(round(float(self.scenario.periods) * self.trajectory.period / self.robot.Ts)))
+        if max_episode_steps is not None and max_episode_steps != -1:  # -1: no limit, as gymnasium.make
+            if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
+                raise ValueError(f"max_episode_steps must be a positive integer, -1 or None, got {max_episode_steps!r}")
+            self.n_steps = min(self.n_steps, max_episode_steps)
         self.ref = self.trajectory.reference(self.n_steps, self.robot.Ts, dtype=dtype)
         self.q0 = (torch.tensor(self.trajectory.start_pose(), dtype=dtype)
                    + torch.tensor(list(self.scenario.q0_offset), dtype=dtype))
@@ -154,7 +240,8 @@ class _Tracking:
         self.observation_space = spaces.Box(low=np.array([-inf, -inf, -np.pi, -inf, -inf], dtype=np.float32),
                                             high=np.array([inf, inf, np.pi, inf, inf], dtype=np.float32),
                                             dtype=np.float32)
-        self.action_space = spaces.Box(low=-self.v_max, high=self.v_max, shape=(2,), dtype=np.float32)
+        self.bound = 1.0 if normalize_actions else self.v_max
+        self.action_space = spaces.Box(low=-self.bound, high=self.bound, shape=(2,), dtype=np.float32)
 
     def start(self, rng: np.random.Generator):
         """One robot's start: (true pose (3,), its Actuation, measured pose (3,))."""
@@ -194,7 +281,7 @@ class _Tracking:
         u = u.reshape(n, 2)
         if not bool(torch.isfinite(u).all()):
             raise ValueError(f"action must be finite, got {u.tolist()}")
-        return u.clamp(-self.v_max, self.v_max)
+        return u.clamp(-self.bound, self.bound) * (self.v_max / self.bound)
 
     def reward(self, q: torch.Tensor, k: torch.Tensor) -> np.ndarray:
         d = self.ref.q_ext[k] - q
@@ -210,42 +297,63 @@ class _Tracking:
         return out
 
 
+def _from_core(get, doc: str) -> property:
+    return property(lambda self: get(self._core), doc=doc)
+
+
 class _CoreView:
-    """Read-only views of the shared tracking core, common to the single and vector envs."""
+    """Read-only views of the shared tracking core, and the rendering, common to both envs."""
 
     _core: "_Tracking"
+    reference = _from_core(lambda c: c.ref, "the sampled :class:`~mobile_nn.trajectories.Reference`")
+    trajectory = _from_core(lambda c: c.trajectory, "the :class:`~mobile_nn.trajectories.Trajectory`")
+    scenario = _from_core(lambda c: c.scenario, "the :class:`~mobile_nn.scenarios.Scenario`")
+    true_plant = _from_core(lambda c: c.true_plant, "the true plant (axle ``L * (1 + scenario.mismatch.L)``)")
+    n_steps = _from_core(lambda c: c.n_steps, "samples per episode")
+    Ts = _from_core(lambda c: c.robot.Ts, "sample time (s)")
+    L = _from_core(lambda c: c.robot.L, "nominal wheel base (m), the one a controller is told")
+    v_max = _from_core(lambda c: c.v_max, "wheel-speed bound of the commands (m/s)")
+    pose = property(lambda self: self._state(self._q), doc="the TRUE pose, (3,) or (N, 3) (a tensor)")
+    measured_pose = property(lambda self: self._state(self._q_meas), doc="the pose the observation is from")
 
-    @property
-    def reference(self):
-        return self._core.ref
+    def _state(self, q: torch.Tensor | None) -> torch.Tensor:
+        if q is None:
+            raise RuntimeError("call reset() first")
+        return q if isinstance(self, VectorEnv) else q[0]
 
-    @property
-    def trajectory(self):
-        return self._core.trajectory
+    def _init_render(self, render_mode, normalize_actions) -> None:
+        if not isinstance(normalize_actions, (bool, np.bool_)):
+            raise ValueError(f"normalize_actions must be True or False, got {normalize_actions!r}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode {render_mode!r} is not supported; use one of {RENDER_MODES} or None")
+        self.render_mode = render_mode
+        self._renderer: _Renderer | None = None
+        self._trails: list[list[np.ndarray]] = []  # each robot's true poses since its reset, when rendering
 
-    @property
-    def scenario(self) -> Scenario:
-        return self._core.scenario
+    def _record(self, q: torch.Tensor, restarted=None) -> None:
+        if self.render_mode is None:  # the trails cost nothing when nothing renders
+            return
+        for i, trail in enumerate(self._trails):
+            if restarted is not None and restarted[i]:
+                trail.clear()
+            trail.append(q[i].numpy().copy())
+        if self.render_mode == "human":  # Gymnasium's convention: human mode draws on reset and step
+            self.render()
 
-    @property
-    def true_plant(self) -> Unicycle:
-        return self._core.true_plant
+    def render(self) -> np.ndarray | None:
+        """The current (H, W, 3) uint8 frame (``rgb_array``), or draw it in the window (``human``)."""
+        if self.render_mode is None:
+            return None
+        if not self._trails:
+            raise RuntimeError("call reset() before render()")
+        if self._renderer is None:
+            self._renderer = _Renderer(self.render_mode, self._core, len(self._trails), self.metadata["render_fps"])
+        return self._renderer.draw([np.stack(t) for t in self._trails], self._k.numpy())
 
-    @property
-    def n_steps(self) -> int:
-        return self._core.n_steps
-
-    @property
-    def Ts(self) -> float:
-        return self._core.robot.Ts
-
-    @property
-    def L(self) -> float:
-        return self._core.robot.L
-
-    @property
-    def v_max(self) -> float:
-        return self._core.v_max
+    def close_extras(self, **kwargs) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
 
 class UnicycleTrackingEnv(_CoreView, gym.Env):
@@ -263,46 +371,39 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
         periods: episode length in periods of the trajectory, used when there is no
             scenario or the scenario mapping has no ``periods``; contradicting an explicit
             ``scenario.periods`` raises ``ValueError``. Default: 1.
-        v_max: bound of the action space (m/s); commands are clipped to it.
+        v_max: wheel-speed bound of the commands (m/s); commands are clipped to it.
         start_noise: optional [sx, sy, stheta], Gaussian start-pose noise drawn on reset.
+        normalize_actions: False (default): actions are wheel speeds in m/s, the action
+            space [-v_max, v_max]^2, what the classical and neural controllers output.
+            True: the action space is [-1, 1]^2 (what RL libraries expect) and an action
+            is scaled by ``v_max``.
+        render_mode: None, ``"rgb_array"`` (``render()`` returns an (H, W, 3) uint8 frame
+            of the reference, the robot's trail and its body) or ``"human"`` (a matplotlib
+            window updated on every step; where no window can open, a warning and nothing).
 
     Attributes: ``pose`` (3,) the TRUE pose (for analysis, or a controller that may cheat),
     ``measured_pose`` (3,) what the controller should see, ``k`` sample, ``reference`` the
     sampled :class:`~mobile_nn.trajectories.Reference`, ``scenario``, ``true_plant``.
     ``info`` holds ``k``, ``t`` (s), ``pose`` (true), ``measured_pose``, ``reference_pose``
-    q_r(k) and, after a step, ``command`` (the clipped action) and ``applied`` (the wheel
-    speeds the true plant integrated).
+    q_r(k) and, after a step, ``command`` (the clipped action in m/s) and ``applied`` (the
+    wheel speeds the true plant integrated).
     """
 
-    metadata = {"render_modes": [], "render_fps": 10}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10}
 
     def __init__(self, trajectory=None, scenario=None, Ts: float = 0.1, L: float = 0.306,
                  periods: float | None = None, v_max: float = DEFAULT_V_MAX, start_noise=None,
-                 render_mode: str | None = None):
-        if render_mode is not None:
-            raise ValueError(f"render_mode {render_mode!r} is not supported (no rendering)")
-        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max, start_noise)
+                 normalize_actions: bool = False, render_mode: str | None = None):
+        self._init_render(render_mode, normalize_actions)
+        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max, start_noise, normalize_actions)
         self.observation_space = self._core.observation_space
         self.action_space = self._core.action_space
-        self.render_mode = None
         self._q: torch.Tensor | None = None
         self._q_meas: torch.Tensor | None = None
         self._acts: list = []
         self._k = torch.zeros(1, dtype=torch.long)
 
     # ------------------------------------------------------------------ state
-    @property
-    def pose(self) -> torch.Tensor:
-        if self._q is None:
-            raise RuntimeError("call reset() first")
-        return self._q[0]
-
-    @property
-    def measured_pose(self) -> torch.Tensor:
-        if self._q_meas is None:
-            raise RuntimeError("call reset() first")
-        return self._q_meas[0]
-
     @property
     def k(self) -> int:
         return int(self._k[0])
@@ -319,6 +420,8 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
         q, act, qm = self._core.start(self.np_random)
         self._q, self._q_meas, self._acts = q[None], qm[None], [act]
         self._k = torch.zeros(1, dtype=torch.long)
+        self._trails = [[]]
+        self._record(self._q)
         return self._core.observation(self._q_meas, self._k)[0], self._info()
 
     def step(self, action):
@@ -331,8 +434,12 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
         self._k = self._k + 1
         reward = float(self._core.reward(self._q, self._k)[0])
         truncated = self.k >= self._core.n_steps
+        self._record(self._q)
         return (self._core.observation(self._q_meas, self._k)[0], reward, False, truncated,
                 self._info(u_cmd, u))
+
+    def close(self) -> None:
+        self.close_extras()
 
 
 class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
@@ -351,42 +458,33 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
     ``pose`` (N, 3, true), ``measured_pose`` (N, 3) and ``k`` (N,) expose the state as
     tensors; infos hold arrays ``k``, ``t``, ``pose``, ``measured_pose``,
     ``reference_pose`` and, after a step, ``command`` and ``applied``.
+    ``max_episode_steps`` (what ``gymnasium.make_vec`` passes from the registered spec;
+    None or -1: no limit) truncates episodes longer than it, as ``gymnasium.make``'s
+    TimeLimit does for the single env. ``render()`` draws all robots in one frame.
     """
 
-    metadata = {"render_modes": [], "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, trajectory=None, scenario=None, Ts: float = 0.1,
                  L: float = 0.306, periods: float | None = None, v_max: float = DEFAULT_V_MAX,
-                 start_noise=None, render_mode: str | None = None):
+                 start_noise=None, normalize_actions: bool = False, render_mode: str | None = None,
+                 max_episode_steps: int | None = None):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if render_mode is not None:
-            raise ValueError(f"render_mode {render_mode!r} is not supported (no rendering)")
-        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max, start_noise)
+        self._init_render(render_mode, normalize_actions)
+        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max, start_noise, normalize_actions,
+                               max_episode_steps)
         self.num_envs = num_envs
         self.single_observation_space = self._core.observation_space
         self.single_action_space = self._core.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self.render_mode = None
         self._q: torch.Tensor | None = None
         self._q_meas: torch.Tensor | None = None
         self._acts: list = []
         self._rngs: list[np.random.Generator] | None = None
         self._k = torch.zeros(num_envs, dtype=torch.long)
         self._autoreset = np.zeros(num_envs, dtype=bool)
-
-    @property
-    def pose(self) -> torch.Tensor:
-        if self._q is None:
-            raise RuntimeError("call reset() first")
-        return self._q
-
-    @property
-    def measured_pose(self) -> torch.Tensor:
-        if self._q_meas is None:
-            raise RuntimeError("call reset() first")
-        return self._q_meas
 
     @property
     def k(self) -> torch.Tensor:
@@ -416,6 +514,8 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
         self._q_meas = torch.stack([s[2] for s in starts])
         self._k = torch.zeros(self.num_envs, dtype=torch.long)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._trails = [[] for _ in range(self.num_envs)]
+        self._record(self._q)
         return self._core.observation(self._q_meas, self._k), self._core.info(self._q, self._q_meas, self._k)
 
     def step(self, actions):
@@ -444,6 +544,7 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
         truncated[again] = False
         self._q, self._q_meas, self._k = q, q_meas, k
         terminated = np.zeros(n, dtype=bool)
+        self._record(q, again)
         self._autoreset = truncated | terminated
         return (core.observation(q_meas, k), rewards, terminated, truncated.copy(),
                 core.info(q, q_meas, k, u_cmd, u))
