@@ -9,7 +9,6 @@ import math
 import os
 import shutil
 import sys
-import time
 import traceback
 from pathlib import Path
 from typing import Callable
@@ -54,16 +53,33 @@ def group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
     return out
 
 
+def hydra_group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
+    """Hydra's own config groups (hydra/launcher, hydra/sweeper/sampler, ...) and their
+    options as Hydra's search path finds them: its own, its plugins' and conf/hydra/'s."""
+    with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):  # restores GlobalHydra on exit
+        loader, out, todo = GlobalHydra.instance().config_loader(), {}, ["hydra"]
+        while todo:
+            g = todo.pop()
+            todo += [f"{g}/{sub}" for sub in loader.list_groups(g)]
+            out[g] = sorted(loader.get_group_options(g))
+    return {g: opts for g, opts in out.items() if g != "hydra"}
+
+
 def check_group_overrides(argv: list[str], conf_dir: Path = CONF_DIR) -> None:
-    """Reject ``group=option`` overrides naming an option that does not exist, in one line
-    (before Hydra prints its multi-line message)."""
+    """Reject ``group=option`` overrides naming an option (or a Hydra group) that does not
+    exist, in one line (before Hydra prints its multi-line message)."""
     groups = group_options(conf_dir)
+    if any(a.lstrip("+~").startswith("hydra/") for a in argv):
+        groups.update(hydra_group_options(conf_dir))
     for arg in argv:
         if arg.startswith("-") or "=" not in arg:
             continue
         key, _, val = arg.partition("=")
         key = key.lstrip("+~")
-        if key in groups and not key.startswith("hydra"):
+        if key.startswith("hydra/") and key not in groups:
+            raise ConfigError(f"{key} is not a config group of Hydra's; its groups: "
+                              f"{', '.join(g for g in sorted(groups) if g.startswith('hydra/'))}")
+        if key in groups:
             for v in val.split(","):
                 v = v.strip()
                 if v and v != "null" and not v.startswith(("choice(", "range(", "glob(")) and v not in groups[key]:
@@ -73,14 +89,14 @@ def check_group_overrides(argv: list[str], conf_dir: Path = CONF_DIR) -> None:
 
 def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> None:
     """Compose the config the way Hydra will and turn any override error into one
-    ConfigError line (Hydra's own report spans several lines). Sweeps are left to Hydra."""
+    ConfigError line (Hydra's own report spans several lines). Sweeps and other flags
+    (-m, -c job, --help, ...) are left to Hydra once the group options are checked."""
     check_group_overrides(argv, conf_dir)
-    if any(a in ("-m", "--multirun") or a.startswith("--") for a in argv):
+    if any(a.startswith("-") for a in argv):
         return
-    overrides = [a for a in argv if not a.startswith(("hydra.", "hydra/", "+hydra", "-"))]
     try:
         with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
-            compose(config_name, overrides=overrides)
+            compose(config_name, overrides=list(argv))
     except Exception as e:  # ConfigCompositionException, OverrideParseException, ...
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
         cause = e.__cause__
@@ -524,7 +540,6 @@ def _compose_train(overrides: list[str]) -> DictConfig:
 def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
     """What ``scripts/compare.py`` runs: train missing neural runs, compare, write tables."""
     out = Path(out_dir)
-    t0 = time.perf_counter()
     names = list(cfg.controllers)
     ctrl_dir = CONF_DIR / "controller"
     for n in names:
@@ -592,6 +607,4 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
               f"(neural: one training run per seed; scenario noise seeded the same).\n\n")
     write_comparison(out, rows, results, episodes, header)
     atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
-    print((out / "comparison.md").read_text())
-    print(f"compare: {time.perf_counter() - t0:.0f} s -> {out}")
     return float(np.mean([r["tracking_mse_mean"] for r in rows]))
