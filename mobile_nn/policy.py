@@ -184,9 +184,7 @@ class Policy:
     @property
     def start_pose(self) -> list[float]:
         """Where the run's robot started: the trajectory's ``start_pose()``."""
-        if self.trajectory is not None:
-            return self.trajectory.start_pose()
-        return self._ref.q[0].tolist()
+        return self._ref.q[0].tolist() if self.trajectory is None else self.trajectory.start_pose()
 
     @property
     def u_prev(self) -> torch.Tensor | None:
@@ -226,15 +224,13 @@ class Policy:
     def step(self, pose, t: float) -> tuple[float, float]:
         """Wheel speeds (VR, VL) in m/s for one robot at measured ``pose`` (x, y, theta)
         and time ``t`` (s) since the start of the reference."""
-        q = self._pose(pose, "pose", (1,))
-        u = self._step(q, t)
+        u = self._step(self._pose(pose, "pose", (1,)), t)
         return float(u[0]), float(u[1])
 
     def step_batch(self, poses, t: float):
         """(B, 2) wheel speeds for (B, 3) poses at one time ``t``; a tensor in gives a
         tensor out (in its dtype), anything else an ndarray."""
-        q = self._pose(poses, "poses", (2,))
-        u = self._step(q, t)
+        u = self._step(self._pose(poses, "poses", (2,)), t)
         if isinstance(poses, torch.Tensor):  # a copy: u is also the next step's u_prev
             return u.to(poses.dtype if poses.is_floating_point() else self.dtype, copy=True)
         return u.numpy().copy()
@@ -274,8 +270,7 @@ class Policy:
 
     def _cover(self, k: int) -> None:
         """Make the reference hold sample k (sampling a longer one from the trajectory)."""
-        have = self._ref.q_ext.shape[0]
-        if k < have:
+        if k < self._ref.q_ext.shape[0]:
             return
         if self.trajectory is None:
             raise ValueError(f"t={(k - 2) * self.Ts:g} s is past the end of the given reference "
@@ -332,8 +327,7 @@ class ControllerGraph(nn.Module):
 
     def __init__(self, controller: Controller, predictor: Predictor | None = None):
         super().__init__()
-        self.controller = controller
-        self.predictor = predictor
+        self.controller, self.predictor = controller, predictor
 
     def forward(self, pose, q_ref1, q_ref2, u_prev):
         c = self.controller
@@ -399,10 +393,7 @@ def _trajectory_description(policy: Policy) -> dict | None:
     """The followed trajectory as ``{"name": registry name, **parameters}`` (None for a
     fixed Reference)."""
     t = policy.trajectory
-    if t is None:
-        return None
-    params = dataclasses.asdict(t) if dataclasses.is_dataclass(t) else {}
-    return json.loads(json.dumps({"name": getattr(t, "name", type(t).__name__), **params}, default=str))
+    return None if t is None else json.loads(json.dumps({"name": t.name, **dataclasses.asdict(t)}, default=str))
 
 
 def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[str, Any]:
@@ -416,9 +407,8 @@ def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[st
                                         "u": "(B,2) wheel speeds VR, VL in m/s"},
           "trajectory": _trajectory_description(policy)}
     if graph.predictor is not None:
-        md["predictor"] = graph.predictor.metadata()
-        md["predictor_inputs"] = list(PREDICTOR_INPUT_NAMES)
-        md["predictor_outputs"] = list(PREDICTOR_OUTPUT_NAMES)
+        md.update(predictor=graph.predictor.metadata(), predictor_inputs=list(PREDICTOR_INPUT_NAMES),
+                  predictor_outputs=list(PREDICTOR_OUTPUT_NAMES))
     return md
 
 
