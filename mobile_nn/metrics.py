@@ -34,18 +34,13 @@ def tracking_metrics(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
         "control_smoothness": float((du ** 2).sum(-1).mean()) if len(du) else 0.0,
     }
     if period_steps:
-        n = sq.shape[0]
-        per_mse, per_rmse = [], []
-        for start in range(0, n, period_steps):
-            sl = slice(start, min(n, start + period_steps))
-            per_mse.append(float(sq[sl].mean()))
-            per_rmse.append(float(d2[sl].mean().sqrt()))
+        starts = range(0, sq.shape[0], period_steps)
+        per_mse = [float(sq[s:s + period_steps].mean()) for s in starts]
+        per_rmse = [float(d2[s:s + period_steps].mean().sqrt()) for s in starts]
         out["per_period_mse"] = per_mse
         out["per_period_position_rmse"] = per_rmse
         out["final_period_mse"] = per_mse[-1]
         out["final_period_position_rmse"] = per_rmse[-1]
-    for k, v in out.items():
-        vals = v if isinstance(v, list) else [v]
-        if not all(math.isfinite(x) for x in vals):
-            out["finite"] = False
+    if not all(math.isfinite(x) for v in out.values() for x in (v if isinstance(v, list) else [v])):
+        out["finite"] = False
     return out
