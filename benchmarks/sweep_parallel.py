@@ -4,7 +4,7 @@ run sequentially by Hydra's basic launcher, in one command.
     .venv/bin/python benchmarks/sweep_parallel.py [--workers 2] [--keep]
 
 Each sweep is one ``scripts/train.py -m`` subprocess, start-up included: experiment=smoke,
-4 controller.lr x 4 seed values. The headline ``value`` is joblib/sequential wall time for
+4 controller.smoothness_weight x 4 seed values. The headline ``value`` is joblib/sequential wall time for
 the grid as a user would run it (figures on, the default; target <= 0.7); the same ratio
 with ``figures=false`` (the lighter jobs the tests use) is reported under ``variants``.
 Writes benchmarks/results/sweep_parallel.json. Also checks that every job finished with
@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 TRAIN = REPO / "scripts" / "train.py"
 RESULT = REPO / "benchmarks" / "results" / "sweep_parallel.json"
 TARGET = 0.7
-GRID = ["controller.lr=0.005,0.01,0.02,0.04", "seed=0,1,2,3"]
+GRID = ["controller.smoothness_weight=0.001,0.003,0.01,0.03", "seed=0,1,2,3"]
 FIXED = ["experiment=smoke", "progress=false"]
 VARIANTS = {"default": [], "figures=false": ["figures=false"]}  # the first is the headline
 

@@ -252,6 +252,8 @@ def validate(cfg: DictConfig) -> None:
     _require_positive(cfg, "controller.train_periods")
     _require_positive(cfg, "controller.train_robots", integer=True)
     positive("controller.horizon", integer=True)
+    positive("controller.smoothness_weight", allow_zero=True)
+    positive("controller.v_max", optional=True)
     one_of("controller.frame", list(FRAMES))
     one_of("controller.jacobian", list(JACOBIANS))
     noise = OmegaConf.select(cfg, "controller.start_noise")
@@ -307,9 +309,9 @@ def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
     residual, lbfgs = is_residual_optimizer(probe), isinstance(probe, torch.optim.LBFGS)
     if (residual or lbfgs) and sc.mode != "batched":
         raise ConfigError(f"{key}.optimizer: {node._target_} takes whole-batch steps; it needs {key}.mode=batched")
-    if residual and key == "controller":
-        raise ConfigError(f"{key}.optimizer: {node._target_} needs residuals; the controller stage takes a "
-                          f"gradient optimiser (torch.optim)")
+    if residual and key == "controller" and cfg.controller.get("frame", "exact") != "exact":
+        raise ConfigError(f"{key}.optimizer: {node._target_} minimises residuals; controller.frame=literal "
+                          f"(eq. 42/48's surrogate) needs a gradient optimiser (torch.optim)")
     if lbfgs and population > 1:
         raise ConfigError(f"{key}.optimizer: torch.optim.LBFGS would run one line search for all {population} "
                           f"members; use mobile_nn.lm.LevenbergMarquardt or a first-order optimiser")
@@ -322,6 +324,7 @@ def run_config(cfg: DictConfig) -> RunConfig:
     population = int(cfg.get("population", 1) or 1)
     ctrl = ControllerTraining(stage=stage_config(cfg, "controller", population), frame=c.get("frame", "exact"),
                               jacobian=c.get("jacobian", "predictor"), horizon=int(c.get("horizon", 1)),
+                              smoothness_weight=float(c.get("smoothness_weight", 0.0)),
                               train_periods=float(c.get("train_periods", 1)), train_robots=int(c.get("train_robots", 1)),
                               start_noise=tuple(float(v) for v in c.get("start_noise", (0, 0, 0))))
     plain = OmegaConf.to_container(cfg, resolve=True)

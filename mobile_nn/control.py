@@ -11,6 +11,7 @@ way the neural controller is driven in it (the step API included).
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -21,7 +22,7 @@ from tqdm.auto import tqdm
 from .identification import StageResult, pose_sq_error
 from .members import Members, call
 from .models.base import Controller, Predictor
-from .optim import StageConfig, check_finite, lr_at, make_optimizer
+from .optim import StageConfig, check_finite, is_residual_optimizer, lr_at, make_optimizer
 from .robot import Unicycle, robot_frame_error
 
 __all__ = ["Rollout", "rollout", "Loop", "closed_loop", "NeuralPolicy", "train_controller", "model_loss", "FRAMES",
@@ -178,7 +179,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                      q0: torch.Tensor, n_steps: int, cfg: StageConfig, frame: str = "exact",
                      jacobian: str = "predictor", log: Callable[[str, list[float], int], None] | None = None,
                      progress: bool = True, stage: str = "controller", checkpoint=None,
-                     horizon: int = 1) -> StageResult:
+                     horizon: int = 1, smoothness_weight: float = 0.0) -> StageResult:
     """Train the controller(s) online through the frozen predictor(s) (or, as an ablation,
     through the differentiable plant itself with ``jacobian='plant'``).
 
@@ -189,6 +190,12 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     frozen model from each visited pose, the controller closing the loop on the model's
     predictions, backpropagated through the whole rollout (``q_ref`` needs
     ``n_steps + H + 1`` samples).
+
+    ``smoothness_weight`` w adds 0.5 w |u(k) - u(k-1)|^2 per step (m/s) to the loss, for
+    commands as smooth as a classical law's. With a least-squares optimiser
+    (:class:`~mobile_nn.lm.LevenbergMarquardt`) each update is a damped Gauss-Newton step
+    on the same loss written as residuals, each robot's visited pose one sample; its
+    damping floor is a trust region, since the poses were visited with the old weights.
 
     ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss.
     The monitored MSE of an epoch is the closed-loop tracking MSE of the first robot;
@@ -213,6 +220,8 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         raise ValueError(f"controller.horizon must be an integer >= 1, got {horizon!r}")
     if horizon > 1 and cfg.mode != "batched":
         raise ValueError("controller.horizon > 1 needs controller.mode=batched")
+    if not (math.isfinite(smoothness_weight) and smoothness_weight >= 0):
+        raise ValueError(f"controller.smoothness_weight must be a finite number >= 0, got {smoothness_weight!r}")
     if q_ref.shape[-2] < n_steps + horizon + 1:
         raise ValueError(f"the reference has too little lookahead for controller.horizon={horizon}")
     model = predictor if jacobian == "predictor" else None
@@ -227,6 +236,9 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
 
     params = controller.trainable()
     opt = make_optimizer(params, cfg)
+    if is_residual_optimizer(opt) and (frame != "exact" or cfg.mode != "batched"):
+        raise ValueError("a least-squares controller optimiser needs controller.frame=exact and mode=batched "
+                         "(eq. 42/48's literal rule is no least-squares loss)")
     res = StageResult(controller.n)
     start = checkpoint.restore(controller, opt, res) if checkpoint is not None else 0
 
@@ -251,16 +263,41 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
         return ro.q, ro.u_prev, ro.states, mse
 
-    def chunk_loss(c, p, q_m, up, st, r_ext):
-        """The H-step loss from the visited poses of one chunk, and the one-step predictions."""
-        loss, q_first = 0.0, None
+    def window(c, p, q_m, up, st, r_ext):
+        """The H-step rollout of the frozen model from visited poses, the controller
+        closing the loop on the model's predictions: per step, the reference, the
+        prediction and the change of command."""
+        steps = []
         for j in range(horizon):
             u = c(c.features(q_m, r_ext[..., j + 1, :], r_ext[..., j + 2, :], up))
             q_m, st = _predict(p, plant, u, q_m, st)
-            loss = loss + model_loss(r_ext[..., j + 1, :], q_m, frame).mean()
-            q_first = q_m if q_first is None else q_first
+            steps.append((r_ext[..., j + 1, :], q_m, u - up))
             up = u
-        return loss, pose_sq_error(r_ext[..., 1, :], q_first.detach()).mean()
+        return steps
+
+    def chunk_loss(c, p, q_m, up, st, r_ext):
+        """The H-step loss from the visited poses of one chunk, and the one-step model error."""
+        steps = window(c, p, q_m, up, st, r_ext)
+        loss = sum(model_loss(r, qm, frame).mean() + 0.5 * smoothness_weight * (du ** 2).sum(-1).mean()
+                   for r, qm, du in steps)
+        return loss, pose_sq_error(steps[0][0], steps[0][1].detach()).mean()
+
+    def residual(c, p, q_m, up, r_ext, *st):
+        """The same loss as residuals of one visited pose (or a batch of them), for a
+        least-squares optimiser: 0.5 |r|^2 is :func:`chunk_loss`'s term."""
+        w = smoothness_weight ** 0.5
+        return torch.cat([t for r, qm, du in window(c, p, q_m, up, st, r_ext)
+                          for t in ((robot_frame_error(r, qm), w * du) if w > 0 else (robot_frame_error(r, qm),))], -1)
+
+    lead = 1 if controller.stacked else 0
+
+    def samples(x: torch.Tensor, core: int) -> torch.Tensor:
+        """Robots and steps flattened into one axis of samples (behind the member axis)."""
+        return x.reshape(x.shape[:lead] + (-1,) + x.shape[x.dim() - core:])
+
+    through = (predictor,) if model is not None else ()
+    lm_residual = residual if model is not None else (lambda c, *a: residual(c, None, *a))
+    least_squares = is_residual_optimizer(opt)
 
     bar = tqdm(range(start, cfg.epochs), desc=f"controller/{stage}", disable=not progress, leave=False,
                dynamic_ncols=True, initial=start, total=cfg.epochs)
@@ -289,10 +326,20 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                 r_ext = torch.stack([q_ref[..., idx + j, :] for j in range(horizon + 2)], -2)
                 st = tuple(s[..., idx, :] for s in states)
                 first = []  # the one-step model error at the chunk's weights before the step
+                q_i, up_i = q[..., idx, :], u_prev[..., idx, :]
+                if least_squares:
+                    with torch.no_grad():
+                        first.append(run(chunk_loss, q_i, up_i, st, r_ext)[1])
+                    r_all = r_ext.reshape(r_ext.shape[:lead] + (1,) * (q_i.dim() - r_ext.dim() + 1)
+                                          + r_ext.shape[lead:]).expand(q_i.shape[:-1] + r_ext.shape[-2:])
+                    opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(r_all, 2),
+                             *(samples(x, 1) for x in st), frozen=through)
+                    model_sq = model_sq + first[0] * len(idx)
+                    continue
 
                 def closure():
                     opt.zero_grad(set_to_none=True)
-                    loss, msq = run(chunk_loss, q[..., idx, :], u_prev[..., idx, :], st, r_ext)
+                    loss, msq = run(chunk_loss, q_i, up_i, st, r_ext)
                     loss.sum().backward()  # members share no weights: each gets its own gradient
                     check_finite(loss, params, stage, ep)
                     first.append(msq)
@@ -304,7 +351,8 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         else:
             before = list(stopped)
             frozen = controller.state_dict() if any(before) else None
-            mse, model_mse = _online_epoch(run, plant, q_ref, q0, n_steps, opt, frame, params, stage, ep)
+            mse, model_mse = _online_epoch(run, plant, q_ref, q0, n_steps, opt, frame, params, stage, ep,
+                                           smoothness_weight)
             keep_stopped(frozen, before)
             mse, model_mse = controller.per_member(mse), controller.per_member(model_mse)
             active = [not s for s in before]
@@ -329,14 +377,14 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     return res
 
 
-def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep):
+def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep, smoothness_weight=0.0):
     """The paper's rule: a gradient step after every control step, then the plant moves.
     Returns the first robot's tracking and model MSE over the epoch."""
 
     def step(c, p, q, st, up, r1, r2):
         u = c(c.features(q, r1, r2, up))
         q_m, st = _predict(p, plant, u, q, st)
-        loss = model_loss(r1, q_m, frame).mean()
+        loss = model_loss(r1, q_m, frame).mean() + 0.5 * smoothness_weight * ((u - up) ** 2).sum(-1).mean()
         with torch.no_grad():
             q_next = plant.step(q, u)
             sq = _first_robot(pose_sq_error(r1, q_next), 0)

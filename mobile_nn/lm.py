@@ -73,14 +73,16 @@ class LevenbergMarquardt:
         """Nothing to clear: no gradients are accumulated in .grad."""
 
     @torch.no_grad()
-    def step(self, members: Members, residual: Callable, *args) -> torch.Tensor:
+    def step(self, members: Members, residual: Callable, *args, frozen: tuple[Members, ...] = ()) -> torch.Tensor:
         """One step for every member.
 
         Args:
             members: the model(s) to update in place.
-            residual: ``residual(model, *samples)`` -> (N, k), the residuals of N samples
-                (of one sample, (k,), for inputs without the sample axis); the loss is the
-                mean over samples of 0.5 |r|^2.
+            residual: ``residual(model, *frozen_models, *samples)`` -> (N, k), the
+                residuals of N samples (of one sample, (k,), for inputs without the sample
+                axis); the loss is the mean over samples of 0.5 |r|^2.
+            frozen: models the residual runs through but this step does not change (the
+                controller's frozen predictor), paired member by member.
             args: the samples' inputs, each with the samples on its first axis (a
                 population's on its second, behind the member dimension).
 
@@ -95,10 +97,10 @@ class LevenbergMarquardt:
             shape = (members.n,) if members.stacked else ()
             self.lam = torch.full(shape, self.damping, dtype=members.params[names[0]].dtype)
         lr, (lo, hi) = self.param_groups[0]["lr"], self.bounds
-        wrapper = Apply([members.module])
+        wrapper = Apply([members.module, *[f.module for f in frozen]])
 
-        def update(theta: dict, lam: torch.Tensor, *a):
-            consts = {"m.0." + k: v for k, v in theta.items() if k not in names}
+        def update(theta: dict, fixed: dict, lam: torch.Tensor, *a):
+            consts = {**{"m.0." + k: v for k, v in theta.items() if k not in names}, **fixed}
 
             def r(p: dict, *sample) -> torch.Tensor:
                 states = {**{"m.0." + k: v for k, v in p.items()}, **consts}
@@ -129,10 +131,12 @@ class LevenbergMarquardt:
             return out, lam, torch.where(ok, f1, f0)
 
         theta = {k: v.detach() for k, v in {**members.params, **members.buffers}.items()}
+        fixed = {f"m.{i + 1}.{k}": v.detach() for i, f in enumerate(frozen)
+                 for k, v in {**f.params, **f.buffers}.items()}
         if members.stacked:
-            out, self.lam, loss = vmap(update)(theta, self.lam, *args)
+            out, self.lam, loss = vmap(update)(theta, fixed, self.lam, *args)
         else:
-            out, self.lam, loss = update(theta, self.lam, *args)
+            out, self.lam, loss = update(theta, fixed, self.lam, *args)
         for k in names:
             members.params[k].copy_(out[k])
         return loss

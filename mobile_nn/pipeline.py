@@ -195,7 +195,8 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
         ctrl = stage("controller", ctrls, lambda ck: train_controller(
             ctrls, preds, parts.robot, _stack([m.ref_train.q_ext for m in ms], stacked),
             _stack([m.q0_train for m in ms], stacked), ms[0].ref_train.n_steps, cc.stage, frame=cc.frame,
-            jacobian=cc.jacobian, log=log, progress=cfg.progress, checkpoint=ck, horizon=cc.horizon))
+            jacobian=cc.jacobian, log=log, progress=cfg.progress, checkpoint=ck, horizon=cc.horizon,
+            smoothness_weight=cc.smoothness_weight))
         if ctrl.target_reached_unix is not None:
             timing["target_reached_unix"] = ctrl.target_reached_unix
         if not all(torch.equal(before[k], v) for k, v in preds.state_dict().items()):

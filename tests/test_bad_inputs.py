@@ -95,7 +95,13 @@ ROWS = [
     # optimisers that do not fit the stage (app.stage_config)
     ("train", "identification.parallel.optimizer._target_=torch.optim.LBFGS population=2",
      "identification.parallel.optimizer", CLI),  # one line search for all members would couple them
-    ("train", "controller.optimizer._target_=mobile_nn.lm.LevenbergMarquardt", "controller.optimizer", CLI),
+    # least squares needs a loss with residuals: eq. 42/48's literal surrogate has none
+    ("train", "controller.frame=literal", "controller.optimizer", CLI),
+    ("train", "controller.v_max=0", "controller.v_max", False),
+    ("train", "controller.v_max=nan", "controller.v_max", False),
+    ("train", "controller.v_max=-1.5", "controller.v_max", False),
+    ("train", "controller.smoothness_weight=-0.1", "controller.smoothness_weight", False),
+    ("train", "controller.smoothness_weight=inf", "controller.smoothness_weight", False),
     ("train", "identification.series_parallel.mode=per_pattern", "identification.series_parallel.optimizer",
      CLI),  # the default Levenberg-Marquardt takes whole-batch steps
     ("train", "controller.mode=foo", "controller.mode", False),

@@ -126,7 +126,7 @@ def test_stage_config_builds_the_optimizer_node():
     assert isinstance(opt, LevenbergMarquardt) and opt.damping == cfg.identification.series_parallel.optimizer.damping
     assert isinstance(stage_config(cfg, "identification.parallel").optimizer([torch.zeros(1, requires_grad=True)],
                                                                            lr=0.1), torch.optim.Adam)
-    cfg = _compose("experiment=smoke", "controller.optimizer._target_=torch.optim.SGD", "+controller.optimizer.momentum=0.5")
+    cfg = _compose("experiment=smoke", "controller/optimizer=sgd", "+controller.optimizer.momentum=0.5")
     opt = stage_config(cfg, "controller").optimizer([torch.zeros(1, requires_grad=True)], lr=0.1)
     assert type(opt) is torch.optim.SGD and opt.param_groups[0]["momentum"] == 0.5
     for bad, why in (("controller.optimizer=foo", "must be a node with _target_"),

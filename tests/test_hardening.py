@@ -214,7 +214,7 @@ def killed(tmp_path_factory) -> dict:
 def diverged(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("diverged")
     sgd = "optimizer._target_=torch.optim.SGD"
-    cases = {"controller": [f"controller.{sgd}", "controller.lr=1e9"],
+    cases = {"controller": ["controller/optimizer=sgd", "controller.lr=1e9"],
              "series_parallel": [f"identification.series_parallel.{sgd}",
                                  "~identification.series_parallel.optimizer.damping",  # an LM argument
                                  "identification.series_parallel.lr=1e6",

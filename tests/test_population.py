@@ -150,14 +150,15 @@ def test_first_updates_of_a_member_are_the_single_runs(stage):
 
 VARIANTS = {
     # the paper's rule: a plain SGD step after every pattern / control step (1 epoch: 80 updates)
-    "per-pattern-sgd": ("identification=paper", "controller.optimizer._target_=torch.optim.SGD",
+    "per-pattern-sgd": ("identification=paper", "controller/optimizer=sgd", "controller.horizon=1",
                         "controller.mode=per_pattern", "controller.lr=0.05"),
     # the paper's pose inputs (the default is cos/sin of the heading) and other activations
     "pose-tanh": ("predictor.features=pose", "predictor.activation=tanh", "controller.model.activation=tanh"),
     # the H-step loss through the plant's own Jacobian
     "horizon-plant": ("controller.horizon=2", "jacobian=plant"),
     # absolute-pose inputs, the literal frame, float32
-    "paper-inputs-float32": ("controller.model.inputs=paper", "controller.frame=literal", "dtype=float32"),
+    "paper-inputs-float32": ("controller.model.inputs=paper", "controller.frame=literal", "dtype=float32",
+                             "controller/optimizer=adam", "controller.lr=0.015", "controller.updates_per_epoch=20"),
     # other predictors: their populations are batched too
     "gru": ("predictor=gru",),
     "narx": ("predictor=narx",),

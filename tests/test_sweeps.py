@@ -202,7 +202,8 @@ def test_optuna_search(tmp_path):
         cfg = OmegaConf.load(job / "config.yaml")
         swept = {o.split("=")[0] for o in overrides(job)}
         assert set(params) <= swept
-        assert 0.002 <= cfg.controller.lr <= 0.1 and 4 <= cfg.predictor.hidden <= 12
+        assert 1e-4 <= cfg.controller.smoothness_weight <= 0.03 and 1 <= cfg.controller.horizon <= 8
+        assert 4 <= cfg.predictor.hidden <= 12
         assert 6 <= cfg.controller.model.hidden <= 16 and 0.3 <= cfg.predictor.alpha_range[1] <= 1.0
         m = metrics(job)
         assert m["status"] == "ok"

@@ -1,4 +1,7 @@
 # MLP controller 8-11-2 (eq. 27-31), trained online through the frozen predictor.
+defaults:
+  - optimizer: lm          # controller/optimizer=lm | adam | sgd (conf/controller/optimizer/)
+  - _self_
 kind: neural
 model:
   _target_: mobile_nn.models.mlp.MLPController
@@ -8,19 +11,19 @@ model:
   inputs: error            # error: body-frame errors (invariant) | paper: absolute poses
   activation: bipolar
   init_scale: 0.5
-epochs: 250                # one epoch = one rollout along the reference, then updates_per_epoch updates
-lr: 0.015
-optimizer:
-  _target_: torch.optim.Adam
-  _partial_: true
+  v_max: ${..v_max}
+v_max: null                # actuator bound (m/s): outputs pass through v_max*tanh(u/v_max), in training too
+epochs: 60                 # one epoch = one rollout along the reference, then updates_per_epoch updates
+lr: 1.0
 mode: batched              # batched | per_pattern (one SGD step per control step, the paper)
-schedule: cosine
-lr_final: 0.02
+schedule: constant
+lr_final: 1.0
 keep_best: true            # keep the epoch with the lowest closed-loop tracking MSE
-updates_per_epoch: 20
+updates_per_epoch: 1
 frame: exact               # exact | literal (eq. 42/48 as printed)
 jacobian: predictor        # predictor (the paper) | plant (ablation: true kinematics); or jacobian=plant
-horizon: 1                 # H-step predictive loss through the frozen model (1 = the paper's greedy loss)
+horizon: 5                 # H-step predictive loss through the frozen model (1 = the paper's greedy loss)
+smoothness_weight: 0.003   # weight of 0.5 |u(k) - u(k-1)|^2 (m/s) in the loss (0 = the paper's loss)
 train_periods: 1
 train_robots: 8            # robots per training rollout; the first starts at q(0)
 start_noise: [0.1, 0.1, 0.3]  # std of the other robots' start-pose offsets (m, m, rad)

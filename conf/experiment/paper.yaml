@@ -4,6 +4,7 @@
 # 5329 epochs. Expected to fall short where the README says.
 defaults:
   - override /identification: paper
+  - override /controller/optimizer: sgd
 
 excitation:
   n_sequences: 1
@@ -13,10 +14,9 @@ predictor:
 controller:
   epochs: 5329
   lr: 0.1
-  optimizer:
-    _target_: torch.optim.SGD
-    _partial_: true
   mode: per_pattern
+  horizon: 1               # the paper's greedy one-step loss (eq. 32)
+  smoothness_weight: 0.0
   schedule: constant
   lr_final: 1.0
   keep_best: false

@@ -35,7 +35,8 @@ hydra:
       seed: 0                   # the search is reproducible; change it for another one
       n_startup_trials: 10      # random trials before TPE takes over
     params:
-      controller.lr: tag(log, interval(0.002, 0.1))
+      controller.smoothness_weight: tag(log, interval(0.0001, 0.03))
+      controller.horizon: int(interval(1, 8))
       controller.model.hidden: int(interval(6, 16))
       predictor.hidden: int(interval(4, 12))
       predictor.context_gain_max: interval(1.0, 4.0)

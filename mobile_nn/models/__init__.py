@@ -17,7 +17,7 @@ def from_checkpoint(payload: dict, path="checkpoint"):
     meta = payload.get("metadata") or {}
     kind = meta.get("kind")
     builders = {"elman": (ModifiedElman, ("hidden", "activation", "target", "features", "name")),
-                "mlp": (MLPController, ("hidden", "inputs", "activation", "name"))}
+                "mlp": (MLPController, ("hidden", "inputs", "activation", "name", "v_max"))}
     builders.update(_EXTRA_BUILDERS)
     if kind not in builders:
         raise CheckpointError(f"{path}: unknown model kind {kind!r} in its metadata")

@@ -1,6 +1,8 @@
 """The feedforward kinematics neural controller of eq. 27-31 (figure 4): an MLP 8-11-2."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..robot import wrap_angle
@@ -51,13 +53,18 @@ class MLPController(Controller):
         activation: hidden activation (paper: bipolar sigmoid, eq. 29).
         init_scale: weights start ~ U(-init_scale, init_scale).
         generator: RNG for the initial weights.
+        v_max: actuator bound (m/s): each wheel speed passes through v_max tanh(. / v_max),
+            so it holds by construction and training runs through it; None: unbounded.
     """
 
     def __init__(self, scaling: Scaling, hidden: int = 11, inputs: str = "error",
                  activation: str = "bipolar", init_scale: float = 0.5,
                  generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
-                 name: str = "mlp"):
+                 name: str = "mlp", v_max: float | None = None):
         super().__init__()
+        if v_max is not None and not (isinstance(v_max, (int, float)) and math.isfinite(v_max) and v_max > 0):
+            raise ValueError(f"controller.model.v_max must be a positive finite number or null, got {v_max!r}")
+        self.v_max = None if v_max is None else float(v_max)
         if int(hidden) < 1:
             raise ValueError(f"controller.model.hidden must be >= 1, got {hidden!r}")
         if inputs not in INPUTS:
@@ -87,9 +94,10 @@ class MLPController(Controller):
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         hc = self.act(z @ self.V.mT - self.Vb)
         uff = hc @ self.W.mT - self.Wb
-        return self.u_centre + self.u_scale * uff
+        u = self.u_centre + self.u_scale * uff
+        return u if self.v_max is None else self.v_max * torch.tanh(u / self.v_max)
 
     def metadata(self):
         return {"kind": "mlp", "name": self.name, "hidden": self.hidden, "n_inputs": self.n_inputs,
-                "inputs": self.inputs_kind, "activation": self.act_name,
+                "inputs": self.inputs_kind, "activation": self.act_name, "v_max": self.v_max,
                 "scaling": self.scaling.as_dict()}
