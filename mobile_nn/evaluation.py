@@ -74,8 +74,7 @@ def episode_metrics(ep: Episode) -> dict:
     cmd = tracking_metrics(torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q), torch.as_tensor(ep.u_cmd))
     out["tracking.command_effort"] = cmd["control_effort"]
     out["tracking.command_smoothness"] = cmd["control_smoothness"]
-    n = max(1, len(ep.u))
-    out["tracking.step_time_s"] = ep.compute_time_s / n
+    out["tracking.step_time_s"] = ep.compute_time_s / max(1, len(ep.u))
     out["tracking.failed_solves"] = ep.failures
     out["status"] = "ok" if finite else "diverged"
     return out

@@ -39,14 +39,11 @@ class Scaling:
         box, from the range the excitation data actually covered)."""
         lo, hi = float(u_range[0]), float(u_range[1])
         if box is not None:
-            qlo = [float(v) for v in box[0]]
-            qhi = [float(v) for v in box[1]]
+            qlo, qhi = ([float(v) for v in b] for b in box)
+        elif q_data is None:
+            raise ValueError("an unbounded excitation needs its data to derive the pose scaling")
         else:
-            if q_data is None:
-                raise ValueError("an unbounded excitation needs its data to derive the pose scaling")
-            flat = q_data.reshape(-1, 3)
-            qlo = flat.min(0).values.tolist()
-            qhi = flat.max(0).values.tolist()
+            qlo, qhi = (x.tolist() for x in torch.aminmax(q_data.reshape(-1, 3), dim=0))
         qc = [0.5 * (a + b) for a, b in zip(qlo, qhi)]
         qs = [max(0.5 * (b - a), 1e-6) for a, b in zip(qlo, qhi)]
         qs[0] = qs[1] = max(qs[0], qs[1])
