@@ -7,7 +7,7 @@ from typing import Sequence
 import torch
 
 from ..scaling import Scaling
-from .base import Predictor, State, get_activation, register_scaling, uniform_
+from .base import Predictor, State, check_predictor_args, get_activation, register_scaling, uniform_
 
 __all__ = ["ModifiedElman", "pose_features"]
 
@@ -56,12 +56,9 @@ class ModifiedElman(Predictor):
                  generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
                  name: str = "elman"):
         super().__init__()
-        if int(hidden) < 1:
-            raise ValueError(f"predictor.hidden must be >= 1, got {hidden!r}")
+        check_predictor_args(hidden, features, FEATURES)
         if target not in ("increment", "absolute"):
             raise ValueError(f"predictor.target must be 'increment' or 'absolute', got {target!r}")
-        if features not in FEATURES:
-            raise ValueError(f"predictor.features must be one of {list(FEATURES)}, got {features!r}")
         a0, a1 = (float(v) for v in alpha_range)
         b0, b1 = (float(v) for v in beta_range)
         if not (0.0 <= a0 <= a1 <= 1.0):
@@ -73,10 +70,8 @@ class ModifiedElman(Predictor):
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         H = int(hidden)
         n_in = 2 + FEATURES[features]
-        self.scaling = scaling
+        self.scaling, self.name, self.context_gain_max = scaling, name, context_gain_max
         self.hidden, self.act_name, self.target, self.features_kind = H, activation, target, features
-        self.name = name
-        self.context_gain_max = context_gain_max
         self.act = get_activation(activation)
         self.VH = uniform_((H, n_in), gen, init_scale, dtype)
         self.VC = uniform_((H, H), gen, init_scale, dtype)
