@@ -140,9 +140,8 @@ class Unicycle:
         return ok, q[inside]
 
     def jacobian_u(self, q: torch.Tensor) -> torch.Tensor:
-        """d q(k+1) / d u(k) (..., 3, 2): Ts times the input matrix of eq. 4."""
-        c, s = torch.cos(q[..., 2]), torch.sin(q[..., 2])
-        inv = torch.full_like(c, 1.0 / self.L)
-        rows = [torch.stack((0.5 * c, 0.5 * c), -1), torch.stack((0.5 * s, 0.5 * s), -1),
-                torch.stack((inv, -inv), -1)]
-        return self.Ts * torch.stack(rows, dim=-2)
+        """d q(k+1) / d u(k) (..., 3, 2), Ts times the input matrix of eq. 4: autograd through
+        :meth:`step` (linear in u, so the wheel speeds it is taken at do not matter)."""
+        flat = q.reshape(-1, 3)
+        J = torch.func.vmap(torch.func.jacrev(self.step, argnums=1))(flat, flat.new_zeros(flat.shape[0], 2))
+        return J.reshape(q.shape[:-1] + (3, 2))
