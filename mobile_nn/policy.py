@@ -413,21 +413,17 @@ def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[st
 
 
 def _check_graph(run, graph: ControllerGraph, what: str) -> None:
-    """Compare an exported graph with the eager module on fresh inputs of another batch size."""
+    """Compare the exported programs (``run(method, args)`` -> their outputs, a list) with the
+    eager graph on fresh inputs of another batch size."""
     tol = 1e-9 if next(graph.controller.parameters()).dtype == torch.float64 else 1e-4
-    ctrl, pred = _examples(graph, 5, seed=1)
-    with torch.no_grad():
-        want = graph(*ctrl).numpy()
-        got = np.asarray(run("forward", ctrl))
-        err = float(np.abs(got - want).max())
-        if not err <= tol:
-            raise RuntimeError(f"exported {what} controller differs from the PyTorch one by {err:.3g}")
-        if pred is not None:
-            want = [w.numpy() for w in graph.predict(*pred)]
-            got = run("predict", pred)
-            err = max(float(np.abs(np.asarray(a) - b).max()) for a, b in zip(got, want))
+    for method, part, args in zip(("forward", "predict"), ("controller", "predictor"), _examples(graph, 5, seed=1)):
+        if args is not None:
+            with torch.no_grad():
+                want = getattr(graph, method)(*args)
+            want = [want] if isinstance(want, torch.Tensor) else want
+            err = max(float(np.abs(np.asarray(a) - b.numpy()).max()) for a, b in zip(run(method, args), want))
             if not err <= tol:
-                raise RuntimeError(f"exported {what} predictor differs from the PyTorch one by {err:.3g}")
+                raise RuntimeError(f"exported {what} {part} differs from the PyTorch one by {err:.3g}")
 
 
 def _export(policy: Policy, path, dtype, predictor: bool, fmt: str, build, load) -> list[Path]:
@@ -478,7 +474,7 @@ def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = Non
         def run(method, args):
             with torch.no_grad():
                 out = loaded[method](*args)
-            return out.numpy() if isinstance(out, torch.Tensor) else [o.numpy() for o in out]
+            return [o.numpy() for o in ((out,) if isinstance(out, torch.Tensor) else out)]
 
         return run
 
@@ -540,8 +536,7 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
 
         def run(method, args):
             names = INPUT_NAMES if method == "forward" else PREDICTOR_INPUT_NAMES
-            res = sessions[method].run(None, {n: a.numpy() for n, a in zip(names, args)})
-            return res[0] if method == "forward" else res
+            return sessions[method].run(None, {n: a.numpy() for n, a in zip(names, args)})
 
         return run
 
