@@ -139,10 +139,8 @@ class Trajectory:
         x, y = self.position(k * Ts)
         dx, dy = np.diff(x), np.diff(y)  # chord k -> k+1, index 0 is chord -1 -> 0
         heading = np.unwrap(np.arctan2(dy, dx))
-        if self.difference == "forward":
-            th = heading[1:]  # theta_r(k) from chord k -> k+1
-        else:
-            th = heading[:-1]  # theta_r(k) from chord k-1 -> k
+        # theta_r(k) from chord k -> k+1 (forward) or k-1 -> k (backward)
+        th = heading[1:] if self.difference == "forward" else heading[:-1]
         q = np.stack((x[1:-1], y[1:-1], th[: len(x) - 2]), axis=1)
         dq = np.diff(q, axis=0)
         v = np.hypot(dq[:, 0], dq[:, 1]) / Ts
@@ -425,19 +423,16 @@ class Mixed(Trajectory):
 
     def members(self, run_seed: int = 0) -> list[Trajectory]:
         rng = np.random.default_rng([int(self.seed), int(run_seed)])
-        out = [TRAJECTORIES[self.first]()]
-        for _ in range(int(self.n) - 1):
-            out.append(self._draw(rng, str(rng.choice(list(self.kinds)))))
-        return out
+        return [TRAJECTORIES[self.first]()] + [self._draw(rng, str(rng.choice(list(self.kinds))))
+                                               for _ in range(int(self.n) - 1)]
 
     def batch(self, Ts: float, run_seed: int = 0, dtype=torch.float64):
         """(Reference batched over members, start poses (n, 3))."""
         rng = np.random.default_rng([int(self.seed), int(run_seed), 1])
         mem = self.members(run_seed)
         refs = [m.reference(int(self.steps), Ts, dtype=dtype) for m in mem]
-        q0 = [torch.tensor(mem[0].start_pose(), dtype=dtype)]
-        for r in refs[1:]:
-            q0.append(r.q[0] + torch.as_tensor(rng.normal(0, 1, 3) * np.asarray(self.start_noise), dtype=dtype))
+        q0 = [torch.tensor(mem[0].start_pose(), dtype=dtype)] + [
+            r.q[0] + torch.as_tensor(rng.normal(0, 1, 3) * np.asarray(self.start_noise), dtype=dtype) for r in refs[1:]]
         ref = Reference(t=refs[0].t, q_ext=torch.stack([r.q_ext for r in refs]),
                         v=torch.stack([r.v for r in refs]), omega=torch.stack([r.omega for r in refs]),
                         Ts=Ts, period_steps=int(self.steps))
