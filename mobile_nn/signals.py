@@ -56,11 +56,6 @@ class ExcitationData:
     def n_patterns(self) -> int:
         return self.u.shape[0] * self.u.shape[1]
 
-    def split(self, n_first: int) -> tuple["ExcitationData", "ExcitationData"]:
-        a = ExcitationData(self.u[:n_first], self.q[:n_first], self.trials)
-        b = ExcitationData(self.u[n_first:], self.q[n_first:], self.trials)
-        return a, b
-
 
 @dataclass(frozen=True)
 class HybridPRBS:
