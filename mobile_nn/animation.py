@@ -34,11 +34,9 @@ def animate_episode(ep, path: str | Path, fps: int = 20, max_frames: int = 300) 
     step = max(1, int(np.ceil(len(q) / max_frames)))
     frames = list(range(0, len(q), step))
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
-    pad = 0.3
     allxy = np.vstack((q[:, :2], qr[:, :2]))
-    ax.set_xlim(allxy[:, 0].min() - pad, allxy[:, 0].max() + pad)
-    ax.set_ylim(allxy[:, 1].min() - pad, allxy[:, 1].max() + pad)
-    ax.set_aspect("equal")
+    lo, hi = allxy.min(0) - 0.3, allxy.max(0) + 0.3
+    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal")
     ax.plot(qr[:, 0], qr[:, 1], "k--", lw=1, label="reference")
     trail, = ax.plot([], [], "C0", lw=1.5, label="robot")
     target, = ax.plot([], [], "rx")

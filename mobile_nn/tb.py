@@ -17,12 +17,8 @@ def flat_hparams(cfg: dict, prefix: str = "") -> dict:
         key = f"{prefix}{k}"
         if isinstance(v, dict):
             out.update(flat_hparams(v, key + "."))
-        elif isinstance(v, (bool, int, float, str)):
-            out[key] = v
-        elif v is None:
-            out[key] = "null"
         else:
-            out[key] = str(v)
+            out[key] = v if isinstance(v, (bool, int, float, str)) else "null" if v is None else str(v)
     return out
 
 

@@ -94,9 +94,8 @@ class NeuralTracker(TrackingController):
         # the predictor runs beside the robot only when it is needed, for adaptation
         self.policy = NeuralPolicy(self.controller, ref.q_ext, q0, self.predictor if self.adapt else None)
         if self.adapt:
-            params = list(self.controller.parameters())
-            self.opt = (torch.optim.Adam(params, lr=self.adapt_lr) if self.adapt_optimizer == "adam"
-                        else torch.optim.SGD(params, lr=self.adapt_lr))
+            opt = torch.optim.Adam if self.adapt_optimizer == "adam" else torch.optim.SGD
+            self.opt = opt(self.controller.parameters(), lr=self.adapt_lr)
 
     @property
     def u_prev(self) -> torch.Tensor:
