@@ -232,12 +232,10 @@ class NMPC(TrackingController):
             raise ConfigError(f"controller.tracker.Ts={self.Ts} does not match the reference's "
                               f"sample time {ref.Ts}")
         self.solve_times, self.solve_cpu_times = [], []
-        n = int(np.prod(q0.shape[:-1])) if q0.dim() > 1 else 1
+        n = int(np.prod(q0.shape[:-1]))
         # reference poses (B, M, 3) and feedforward (B, M-1, 2) per robot (shared or batched)
         rq = ref.q_ext.detach().cpu().double().numpy()
         ru = _feedforward(ref, self.L).detach().cpu().double().numpy()
-        if rq.ndim == 2:
-            rq, ru = rq[None], ru[None]
         rq, ru = rq.reshape(-1, *rq.shape[-2:]), ru.reshape(-1, *ru.shape[-2:])
         if rq.shape[0] not in (1, n):
             raise ValueError(f"NMPC: {rq.shape[0]} references for {n} robots")
