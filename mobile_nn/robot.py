@@ -127,10 +127,6 @@ class Unicycle:
         For a batch q0 (B, 3), u (B, N, 2) returns ``ok`` (B,) and ``rollout(q0, u)[ok]``;
         the headings are checked first so x, y are only integrated for the few
         rollouts whose heading stays inside (rejection sampling keeps ~0.1%)."""
-        if q0.dim() != 2 or u.dim() != 3 or q0.shape[0] != u.shape[0]:
-            q = self.rollout(q0, u)
-            ok = ((q > lo) & (q < hi)).all(dim=-1).all(dim=-1)
-            return ok, q[ok]
         th_min, th_max = torch.aminmax(self._headings(q0[:, 2], u), dim=-1)  # NaN -> rejected
         ok = (th_min > lo[2]) & (th_max < hi[2])
         idx = ok.nonzero().squeeze(1)
