@@ -535,8 +535,8 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
                     for m, b in zip(("forward", "predict"), blobs)}
 
         def run(method, args):
-            names = INPUT_NAMES if method == "forward" else PREDICTOR_INPUT_NAMES
-            return sessions[method].run(None, {n: a.numpy() for n, a in zip(names, args)})
+            s = sessions[method]
+            return s.run(None, {i.name: a.numpy() for i, a in zip(s.get_inputs(), args)})
 
         return run
 
@@ -554,8 +554,7 @@ _EXPORTERS = {"pt2": export_pt2, "onnx": export_onnx}
 
 def export(policy: Policy, path: str | Path, fmt: str = "pt2", dtype: str | None = None,
            predictor: bool = True) -> list[Path]:
-    """Export in ``fmt`` (one of :data:`EXPORT_FORMATS`);
-    returns the files written."""
+    """Export in ``fmt`` (one of :data:`EXPORT_FORMATS`); returns the files written."""
     if fmt not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
     dtypes = {"float64": torch.float64, "float32": torch.float32, None: None}
