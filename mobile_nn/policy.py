@@ -156,7 +156,6 @@ class Policy:
                  adapt_optimizer: str = "sgd", frame: str = "exact", adapt_error: str | None = None):
         self.controller, self.predictor = controller, predictor
         self.Ts, self.L = number("Ts", Ts, 0, strict=True), float(L)
-        number("adapt_lr", adapt_lr, 0, strict=True)
         self.dtype = next(controller.parameters()).dtype
         if isinstance(trajectory, Reference):
             if abs(trajectory.Ts - self.Ts) > 1e-12 * max(1.0, self.Ts):
@@ -170,7 +169,7 @@ class Policy:
                                                   dtype=self.dtype)
         self.adapt = bool(adapt)
         extra = {} if adapt_error is None else {"adapt_error": adapt_error}
-        self.tracker = NeuralTracker(controller, predictor, adapt=self.adapt, adapt_lr=float(adapt_lr),
+        self.tracker = NeuralTracker(controller, predictor, adapt=self.adapt, adapt_lr=adapt_lr,
                                      adapt_optimizer=adapt_optimizer, frame=frame, **extra)
         self._batch: tuple[int, ...] | None = None
         self._last: tuple[int, torch.Tensor] | None = None
@@ -260,11 +259,9 @@ class Policy:
             raise ValueError(f"reset() was for a batch of shape {self._batch}, this step has {batch}; "
                              "call reset with the new poses first")
         self._cover(k + 2)
-        ref = self._ref
-        if self.adapt and self._last is not None:
-            k_prev, q_prev = self._last
-            self.tracker.observe(k_prev, q_prev, self.tracker.u_prev, q, ref)
-        u = self.tracker.act(k, q, ref)
+        if self.adapt and self._last is not None:  # learn from the last step, now that q shows where it led
+            self.tracker.observe(*self._last, self.tracker.u_prev, q, self._ref)
+        u = self.tracker.act(k, q, self._ref)
         self._last = (k, q)
         return u
 

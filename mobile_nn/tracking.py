@@ -13,6 +13,7 @@ import time
 import torch
 
 from .control import NeuralPolicy, model_loss
+from .checks import number
 from .robot import wrap_angle
 from .trajectories import Reference
 
@@ -81,7 +82,8 @@ class NeuralTracker(TrackingController):
         if adapt and predictor is None:
             raise ValueError("controller.adapt=true needs the predictor")
         self.controller, self.predictor, self.adapt, self.adapt_error = controller, predictor, bool(adapt), adapt_error
-        self.adapt_lr, self.adapt_optimizer, self.frame = float(adapt_lr), adapt_optimizer, frame
+        self.adapt_lr = number("controller.adapt_lr", adapt_lr, 0, strict=True)
+        self.adapt_optimizer, self.frame = adapt_optimizer, frame
         self.name = name or ("neural_adaptive" if adapt else "neural")
         self._initial = {k: v.clone() for k, v in controller.state_dict().items()}
         if predictor is not None:
