@@ -49,10 +49,8 @@ def robot_frame_error(q_ref: torch.Tensor, q: torch.Tensor, wrap: bool = True) -
     world-frame one; the body frame is what makes a controller input invariant to where
     the robot is and which way it faces.
     """
-    dx = q_ref[..., 0] - q[..., 0]
-    dy = q_ref[..., 1] - q[..., 1]
+    dx, dy, dth = (q_ref - q).unbind(-1)
     c, s = torch.cos(q[..., 2]), torch.sin(q[..., 2])
-    dth = q_ref[..., 2] - q[..., 2]
     if wrap:
         dth = wrap_angle(dth)
     return torch.stack((c * dx + s * dy, -s * dx + c * dy, dth), dim=-1)
@@ -66,8 +64,7 @@ def nonholonomic_residual(q: torch.Tensor, q_dot: torch.Tensor) -> torch.Tensor:
 def accessibility_matrix(theta: torch.Tensor, L: float) -> torch.Tensor:
     """Eq. 9: the matrix [f, g, [f, g]] (..., 3, 3); its determinant is 1/L^2."""
     c, s = torch.cos(theta), torch.sin(theta)
-    one = torch.ones_like(theta)
-    zero = torch.zeros_like(theta)
+    one, zero = torch.ones_like(theta), torch.zeros_like(theta)
     rows = [
         torch.stack((0.5 * c, 0.5 * c, -s / L), dim=-1),
         torch.stack((0.5 * s, 0.5 * s, c / L), dim=-1),
