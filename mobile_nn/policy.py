@@ -1,16 +1,13 @@
 """Trained controllers outside the trainer: load a run directory, step it, export it.
 
-``load_policy(run_dir)`` rebuilds the controller (and the predictor) from the checkpoint
-metadata alone, with no Hydra, and returns a :class:`Policy`: ``reset(q0)`` then, once per
-control sample, ``step(pose, t) -> (VR, VL)``. The policy keeps the previous control, the
-predictor's context state and, with ``adapt=True``, goes on adapting the controller online
-through the frozen predictor (the :class:`~mobile_nn.tracking.NeuralTracker` rule).
-
-:func:`export` writes the controller, features and MLP fused into one graph
-``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)``, plus the predictor's step, for use without
-this package (``scripts/export.py`` is the command line): as ``torch.export`` programs
-(:func:`export_pt2`, the default), as ONNX through the dynamo-based exporter
-(:func:`export_onnx`).
+:func:`load_policy` rebuilds the controller and the predictor from the checkpoint metadata
+alone (no Hydra) and returns a :class:`Policy`: ``reset(q0)``, then ``step(pose, t) ->
+(VR, VL)`` once per control sample; with ``adapt=True`` it goes on adapting the controller
+online through the frozen predictor (the :class:`~mobile_nn.tracking.NeuralTracker` rule).
+:func:`export` writes the fused controller ``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)``
+and the predictor's step for use without this package, as ``torch.export`` programs
+(:func:`export_pt2`, the default) or ONNX (:func:`export_onnx`); ``scripts/export.py`` is
+its command line.
 """
 from __future__ import annotations
 
@@ -441,12 +438,11 @@ def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = Non
                predictor: bool = True) -> list[Path]:
     """``torch.export`` programs saved with ``torch.export.save`` (the default format).
 
-    torch.export takes one method per program and ``torch.export.save`` one program per
-    file, so there are two files: ``path`` holds the fused controller ``(pose, q_ref1,
-    q_ref2, u_prev) -> u`` and, if the run has a predictor and ``predictor`` is true,
-    ``<stem>.predictor.pt2`` beside it holds the predictor step ``(u, q_in, hco, h) ->
-    (q_next, hco_next, h_next)``. Inputs are (B, n) with a dynamic batch size B. Both carry
-    the export metadata as the extra file ``mobile_nn.json``; to use them::
+    One program per file (torch.export takes one method): ``path`` holds the fused controller
+    ``(pose, q_ref1, q_ref2, u_prev) -> u``; ``<stem>.predictor.pt2`` beside it (if the run has
+    a predictor and ``predictor`` is true) the predictor step ``(u, q_in, hco, h) -> (q_next,
+    hco_next, h_next)``. Inputs are (B, n), B dynamic. Both carry the export metadata as the
+    extra file ``mobile_nn.json``::
 
         extra = {"mobile_nn.json": ""}
         controller = torch.export.load("policy.pt2", extra_files=extra).module()
