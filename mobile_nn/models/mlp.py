@@ -1,10 +1,9 @@
 """The feedforward kinematics neural controller of eq. 27-31 (figure 4): an MLP 8-11-2."""
 from __future__ import annotations
 
-import math
-
 import torch
 
+from ..checks import number
 from ..robot import wrap_angle
 from ..scaling import Scaling
 from .base import Controller, get_activation, register_scaling, uniform_
@@ -62,9 +61,7 @@ class MLPController(Controller):
                  generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
                  name: str = "mlp", v_max: float | None = None):
         super().__init__()
-        if v_max is not None and not (isinstance(v_max, (int, float)) and math.isfinite(v_max) and v_max > 0):
-            raise ValueError(f"controller.model.v_max must be a positive finite number or null, got {v_max!r}")
-        self.v_max = None if v_max is None else float(v_max)
+        self.v_max = number("controller.model.v_max", v_max, 0, strict=True, none=True)
         if int(hidden) < 1:
             raise ValueError(f"controller.model.hidden must be >= 1, got {hidden!r}")
         if inputs not in INPUTS:
@@ -72,8 +69,7 @@ class MLPController(Controller):
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         H = int(hidden)
         self.n_inputs = len(INPUTS[inputs])
-        self.scaling, self.hidden, self.inputs_kind, self.act_name = scaling, H, inputs, activation
-        self.name = name
+        self.scaling, self.hidden, self.inputs_kind, self.act_name, self.name = scaling, H, inputs, activation, name
         self.act = get_activation(activation)
         self.V = uniform_((H, self.n_inputs), gen, init_scale, dtype)
         self.Vb = uniform_((H,), gen, init_scale, dtype)
