@@ -12,16 +12,20 @@ __all__ = ["Controller", "Predictor", "ModifiedElman", "GRUPredictor", "NARXPred
            "from_checkpoint"]
 
 
+#: kind -> (class, metadata keys passed to the constructor)
+_BUILDERS = {"elman": (ModifiedElman, ("hidden", "activation", "target", "features", "name")),
+             "mlp": (MLPController, ("hidden", "inputs", "activation", "name", "v_max")),
+             "gru": (GRUPredictor, ("hidden", "features", "name")),
+             "narx": (NARXPredictor, ("hidden", "features", "activation", "name"))}
+
+
 def from_checkpoint(payload: dict, path="checkpoint"):
     """Rebuild a model from a checkpoint's plain metadata and load its weights."""
     meta = payload.get("metadata") or {}
     kind = meta.get("kind")
-    builders = {"elman": (ModifiedElman, ("hidden", "activation", "target", "features", "name")),
-                "mlp": (MLPController, ("hidden", "inputs", "activation", "name", "v_max"))}
-    builders.update(_EXTRA_BUILDERS)
-    if kind not in builders:
+    if kind not in _BUILDERS:
         raise CheckpointError(f"{path}: unknown model kind {kind!r} in its metadata")
-    cls, keys = builders[kind]
+    cls, keys = _BUILDERS[kind]
     try:
         sc = Scaling(**meta["scaling"])
         dtype = next(iter(payload["state_dict"].values())).dtype
@@ -30,8 +34,3 @@ def from_checkpoint(payload: dict, path="checkpoint"):
         raise CheckpointError(f"{path}: metadata does not describe a buildable model ({e})") from None
     load_into(model, payload, path)
     return model
-
-
-#: kind -> (class, metadata keys passed to the constructor); other predictors register here
-_EXTRA_BUILDERS: dict = {"gru": (GRUPredictor, ("hidden", "features", "name")),
-                          "narx": (NARXPredictor, ("hidden", "features", "activation", "name"))}
