@@ -549,7 +549,7 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
         if n not in ("neural", "neural_adaptive") and not (ctrl_dir / f"{n}.yaml").is_file():
             known = sorted(["neural", "neural_adaptive"] + [p.stem for p in ctrl_dir.glob("*.yaml") if p.stem != "mlp"])
             raise ConfigError(f"controllers: unknown controller {n!r}; choose from {', '.join(known)}")
-    cases = []
+    cases, variant = [], {}
     for s in cfg.scenarios:
         if s not in cfg.scenario_defs:
             raise ConfigError(f"scenarios: unknown scenario {s!r}; defined: {', '.join(cfg.scenario_defs)}")
@@ -563,28 +563,36 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
         except (TypeError, ValueError) as e:
             raise ConfigError(f"scenario_defs.{s}: {e}") from None
         cases.append(Case(s, traj, sc))
+        extra = plain.get("train_overrides") or []
+        if not (isinstance(extra, list) and all(isinstance(o, str) for o in extra)):
+            raise ConfigError(f"scenario_defs.{s}.train_overrides: must be a list of override strings")
+        variant[s] = tuple(extra)  # the neural runs this scenario is evaluated with
     seeds = [int(x) for x in cfg.seeds]
     if not seeds:
         raise ConfigError("seeds: needs at least one seed")
     torch.set_num_threads(1)
 
-    # neural runs: given, or trained here with the default recipe and that seed
+    # neural runs: given, or trained here with the default recipe and that seed; a scenario
+    # with train_overrides (an actuator bound, say) gets runs trained with them too
     given = list(cfg.get("runs") or [])
     if len(given) > len(seeds):
         raise ConfigError(f"runs: {len(given)} run dirs for {len(seeds)} seeds")
-    runs = {seeds[i]: Path(str(v)) for i, v in enumerate(given)}
+    runs = {(seeds[i], ()): Path(str(v)) for i, v in enumerate(given)}
     if any(n.startswith("neural") for n in names):
-        for seed in seeds:
-            if seed in runs:
-                continue
-            tcfg = _compose_train([*cfg.train_overrides, f"seed={seed}", "figures=false",
-                                   f"progress={str(bool(cfg.progress)).lower()}"])
-            validate(tcfg)
-            run_dir = out / "train" / f"seed{seed}"
-            atomic_write_bytes(run_dir / "config.yaml", OmegaConf.to_yaml(tcfg, resolve=True).encode())
-            print(f"training the neural controller, seed {seed} -> {run_dir}", flush=True)
-            run_training(build_parts(tcfg), run_config(tcfg), run_dir)
-            runs[seed] = run_dir
+        for extra in dict.fromkeys(variant[c.name] for c in cases):
+            tag = "".join(f"_{o}" for o in extra).replace("/", "-")
+            for seed in seeds:
+                if (seed, extra) in runs:
+                    continue
+                tcfg = _compose_train([*cfg.train_overrides, *extra, f"seed={seed}", "figures=false",
+                                       f"progress={str(bool(cfg.progress)).lower()}"])
+                validate(tcfg)
+                run_dir = out / "train" / f"seed{seed}{tag}"
+                atomic_write_bytes(run_dir / "config.yaml", OmegaConf.to_yaml(tcfg, resolve=True).encode())
+                print(f"training the neural controller, seed {seed}{' ' + ' '.join(extra) if extra else ''} "
+                      f"-> {run_dir}", flush=True)
+                run_training(build_parts(tcfg), run_config(tcfg), run_dir)
+                runs[seed, extra] = run_dir
 
     root = OmegaConf.create({"robot": OmegaConf.to_container(cfg.robot, resolve=True)})
     mlp = OmegaConf.load(ctrl_dir / "mlp.yaml")
@@ -595,7 +603,7 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
             if name in ("neural", "neural_adaptive"):
                 c = OmegaConf.merge(mlp, {"adapt": False},
                                     cfg.neural_adaptive if name == "neural_adaptive" else {})
-                return make_tracker(OmegaConf.merge(root, {"controller": c}), runs[seed], name=name)
+                return make_tracker(OmegaConf.merge(root, {"controller": c}), runs[seed, variant[case.name]], name=name)
             c = classical[name].copy()
             if cfg.tell_classical_v_max and case.scenario.v_max is not None and "v_max" in c.tracker:
                 c.tracker.v_max = case.scenario.v_max

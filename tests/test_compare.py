@@ -62,6 +62,10 @@ def test_compare_writes_rows_for_every_pair(smoke_run, tmp_path):
     (["controllers=[neural,pid]"], "pid"),
     (["scenarios=[mars]"], "mars"),
     (["seeds=[]"], "seeds"),
+    (["scenarios=[lemniscate_saturation]", "scenario_defs.lemniscate_saturation.train_overrides=5"],
+     "scenario_defs.lemniscate_saturation.train_overrides"),
+    (["scenarios=[lemniscate_offset_position]", "scenario_defs.lemniscate_offset_position.knobs.q0_offset=[0.2,nan,0]"],
+     "q0_offset"),
 ])
 def test_compare_bad_names_one_line(tmp_path, args, key):
     proc = run_compare(tmp_path / "c", *args)
@@ -130,3 +134,21 @@ def test_horizon_one_equals_default(robot, scaling):
     _train(a, robot, ref, q0, cfg)
     _train(b, robot, ref, q0, cfg, horizon=1)
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+
+def test_a_scenario_with_train_overrides_is_evaluated_with_its_own_runs(tmp_path):
+    """The saturation scenario's neural runs are trained with the same actuator bound that
+    the scenario applies; the other scenarios keep the plain runs."""
+    out = tmp_path / "cmp"
+    proc = run_compare(out, "controllers=[neural]", "scenarios=[paper_lemniscate,lemniscate_saturation]", "seeds=[0]",
+                       'train_overrides=["experiment=smoke"]')
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    plain, bounded = out / "train" / "seed0", out / "train" / "seed0_controller.v_max=1.0"
+    assert json.loads((plain / "metrics.json").read_text())["status"] == "ok"
+    cfg = (bounded / "config.yaml").read_text()
+    assert "v_max: 1.0" in cfg and "v_max: null" in (plain / "config.yaml").read_text()
+    runs = json.loads((out / "comparison_runs.json").read_text())
+    assert {r["scenario"] for r in runs} == {"paper_lemniscate", "lemniscate_saturation"}
+    # the bounded controller never commands beyond the bound, so the scenario clips nothing
+    _, ctrl = load_run_models(bounded)
+    assert ctrl.v_max == 1.0

@@ -64,7 +64,9 @@ def _q0():
 @pytest.mark.parametrize("mode, opt, lr", [
     ("batched", Adam, 0.03), ("per_pattern", SGD, 0.05),
     # the chunk updates step with a closure, so a line-search optimiser trains the controller too
-    ("batched", functools.partial(torch.optim.LBFGS, max_iter=3, line_search_fn="strong_wolfe"), 0.5)])
+    ("batched", functools.partial(torch.optim.LBFGS, max_iter=3, line_search_fn="strong_wolfe"), 0.5),
+    # least squares through the frozen predictor (the default): it is passed in, never updated
+    ("batched", functools.partial(LevenbergMarquardt, damping=0.3, damping_min=0.3), 1.0)])
 def test_controller_training_leaves_predictor_bit_identical(robot, scaling, trained_predictor, short_ref,
                                                             mode, opt, lr):
     p = trained_predictor

@@ -1,0 +1,108 @@
+"""The controller's least-squares training: Levenberg-Marquardt on the H-step residuals,
+the smoothness term and the actuator bound (trained through)."""
+import functools
+
+import pytest
+import torch
+
+from mobile_nn.control import rollout, train_controller
+from mobile_nn.lm import LevenbergMarquardt
+from mobile_nn.members import Members
+from mobile_nn.metrics import tracking_metrics
+from mobile_nn.checkpoint import checkpoint_payload
+from mobile_nn.models import MLPController, from_checkpoint
+from mobile_nn.optim import StageConfig
+from mobile_nn.trajectories import Lemniscate
+
+F64 = torch.float64
+LM = functools.partial(LevenbergMarquardt, damping=0.3, damping_min=0.3)
+PAPER_BOUND = 0.0031  # the paper's tracking MSE
+
+
+def _train(ctrl, robot, ref, q0, epochs, **kw):
+    cfg = StageConfig(epochs=epochs, lr=1.0, optimizer=LM, updates_per_epoch=1, keep_best=True)
+    return train_controller(Members([ctrl]), None, robot, ref.q_ext, q0, ref.n_steps, cfg, jacobian="plant",
+                            progress=False, **kw)
+
+
+def _metrics(ctrl, robot, ref, q0):
+    with torch.no_grad():
+        ro = rollout(ctrl, robot, ref.q_ext, q0[0] if q0.dim() > 1 else q0, ref.n_steps)
+    return tracking_metrics(ref.q, ro.q, ro.u), ro
+
+
+def _starts(n=4):
+    q0 = torch.tensor(Lemniscate().start_pose(), dtype=F64)
+    g = torch.Generator().manual_seed(0)
+    return torch.cat((q0[None], q0 + torch.randn((n - 1, 3), generator=g, dtype=F64) * torch.tensor([0.1, 0.1, 0.3],
+                                                                                                    dtype=F64)))
+
+
+@pytest.fixture
+def lap(robot):
+    return Lemniscate().reference(100, robot.Ts, lookahead=8)
+
+
+def test_least_squares_reaches_the_paper_bound_in_a_few_epochs(robot, scaling, lap):
+    ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1))
+    res = _train(ctrl, robot, lap, _starts(), epochs=12, horizon=3)
+    m, _ = _metrics(ctrl, robot, lap, _starts())
+    assert res.history[0][0] > 100 * PAPER_BOUND  # an untrained controller is far off
+    assert m["mse"] < PAPER_BOUND, (m["mse"], res.history[0])
+
+
+def test_smoothness_weight_gives_smoother_commands(robot, scaling, lap):
+    out = {}
+    for w in (0.0, 0.03):
+        ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1))
+        _train(ctrl, robot, lap, _starts(), epochs=10, horizon=3, smoothness_weight=w)
+        out[w] = _metrics(ctrl, robot, lap, _starts())[0]
+    assert out[0.03]["control_smoothness"] < out[0.0]["control_smoothness"], out
+    assert out[0.03]["mse"] < PAPER_BOUND  # smoother, and still tracking
+
+
+def test_v_max_bounds_the_commands_by_construction_and_trains_through(robot, scaling, lap):
+    ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1), v_max=1.0)
+    z = torch.randn(64, 8, dtype=F64) * 100  # far outside anything seen
+    u = ctrl(z)
+    assert u.abs().max() <= 1.0
+    _train(ctrl, robot, lap, _starts(), epochs=10, horizon=3)
+    m, ro = _metrics(ctrl, robot, lap, _starts())
+    assert ro.u.abs().max() <= 1.0  # the lemniscate's feedforward needs up to 1.34 m/s
+    assert m["mse"] < 0.1, m  # bounded, and still following (an untrained one drives off)
+    # the bound is part of the model: it survives a checkpoint
+    again = from_checkpoint(checkpoint_payload(ctrl))
+    assert again.v_max == 1.0 and torch.equal(again(z), ctrl(z))
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), "fast"])
+def test_v_max_must_be_positive_and_finite(scaling, bad):
+    with pytest.raises(ValueError, match="v_max"):
+        MLPController(scaling, v_max=bad)
+
+
+@pytest.mark.parametrize("kw, match", [(dict(smoothness_weight=-0.1), "smoothness_weight"),
+                                       (dict(smoothness_weight=float("nan")), "smoothness_weight"),
+                                       (dict(frame="literal"), "frame=exact")])
+def test_least_squares_rejects_what_it_cannot_minimise(robot, scaling, lap, kw, match):
+    with pytest.raises(ValueError, match=match):
+        _train(MLPController(scaling), robot, lap, _starts(), epochs=1, **kw)
+
+
+def test_a_population_takes_the_same_least_squares_steps_as_single_runs(robot, scaling, lap):
+    """Per-member damping and accept/reject under vmap: each member's first epochs match its
+    single run."""
+    seeds, single = (3, 4), []
+    for s in seeds:
+        c = MLPController(scaling, generator=torch.Generator().manual_seed(s))
+        _train(c, robot, lap, _starts(), epochs=3, horizon=2)
+        single.append(c)
+    pop = Members([MLPController(scaling, generator=torch.Generator().manual_seed(s)) for s in seeds], stacked=True)
+    cfg = StageConfig(epochs=3, lr=1.0, optimizer=LM, updates_per_epoch=1, keep_best=True)
+    q0 = _starts().expand(len(seeds), -1, -1)
+    train_controller(pop, None, robot, lap.q_ext.expand(len(seeds), -1, -1), q0, lap.n_steps, cfg, jacobian="plant",
+                     progress=False, horizon=2)
+    for i, c in enumerate(single):
+        a = torch.cat([v.detach().flatten() for v in pop.member(i).parameters()])
+        b = torch.cat([v.detach().flatten() for v in c.parameters()])
+        assert float((a - b).norm() / b.norm()) <= 1e-9, i
