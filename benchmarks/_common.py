@@ -15,7 +15,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
 TRAIN = REPO / "scripts" / "train.py"
-NUMPY_REF = Path(os.environ.get("MOBILE_NN_NUMPY_REF", REPO.parent / "shared" / "ref" / "numpy_ref.py"))
+# the NumPy reference of the paper's recipe is not part of this repository: point
+# MOBILE_NN_NUMPY_REF at its numpy_ref.py to run the benchmarks that time it
+NUMPY_REF = Path(os.environ["MOBILE_NN_NUMPY_REF"]) if os.environ.get("MOBILE_NN_NUMPY_REF") else None
 
 
 def machine() -> dict:
@@ -50,6 +52,9 @@ def train_cmd(run_dir: Path, *overrides: str) -> list[str]:
 
 
 def ref_cmd(*args: str, json_out: Path | None = None) -> list[str]:
+    if NUMPY_REF is None or not NUMPY_REF.is_file():
+        sys.exit(f"error: this benchmark times the NumPy reference: set MOBILE_NN_NUMPY_REF to its numpy_ref.py"
+                 + (f" ({NUMPY_REF} is absent)" if NUMPY_REF else ""))
     cmd = [sys.executable, str(NUMPY_REF), *args]
     return cmd + (["--json", str(json_out)] if json_out else [])
 

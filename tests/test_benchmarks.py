@@ -17,8 +17,9 @@ NEEDS_REF = {"time_to_target"}
 
 @pytest.mark.parametrize("name", BENCH)
 def test_benchmark_smoke(name, tmp_path):
-    if name in NEEDS_REF and not NUMPY_REF.is_file():
-        pytest.skip(f"{name} times the NumPy reference, absent here ({NUMPY_REF}; set MOBILE_NN_NUMPY_REF)")
+    if name in NEEDS_REF and (NUMPY_REF is None or not NUMPY_REF.is_file()):
+        pytest.skip(f"{name} times the NumPy reference, which is not part of this repository: set "
+                    f"MOBILE_NN_NUMPY_REF to its numpy_ref.py" + (f" ({NUMPY_REF} is absent)" if NUMPY_REF else ""))
     out = tmp_path / f"{name}.json"
     r = subprocess.run([sys.executable, str(REPO / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out)],
                        cwd=REPO, capture_output=True, text=True, timeout=600)
