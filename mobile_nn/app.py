@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import sys
 import traceback
@@ -292,10 +293,12 @@ def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
     except Exception as e:  # InstantiationException wraps the class's own error
         cause = e.__cause__ or e
         first = (str(cause).strip().splitlines() or [type(cause).__name__])[0]
-        # name the node's key the message is about (the class's argument, or its _target_)
-        named = [k for k in node if k not in ("_target_", "_partial_") and str(first).startswith(str(k))]
-        sub = named[0] if named else "_target_" if "target" in first.lower() else None
-        raise ConfigError(f"{key}.optimizer{'.' + sub if sub else ''}: {first}") from None
+        # name the node's keys the message is about (the class's arguments, or its _target_)
+        named = sorted((first.find(str(k)), f"{key}.optimizer.{k}") for k in node if k not in ("_target_", "_partial_")
+                       and re.search(rf"\b{re.escape(str(k))}\b", first))
+        where = ", ".join(n for _, n in named) or f"{key}.optimizer" + (
+            "._target_" if "target" in first.lower() else "")
+        raise ConfigError(f"{where}: {first}") from None
     if not hasattr(probe, "step") or not hasattr(probe, "param_groups"):
         raise ConfigError(f"{key}.optimizer: {node._target_} is not an optimiser (no step / param_groups)")
     plain = {k: v for k, v in OmegaConf.to_container(d, resolve=True).items()

@@ -140,11 +140,20 @@ def _first_updates(parts, rc, stage: str, epochs: int = 5):
 STAGES = ["series_parallel", "parallel", "controller"]
 
 
+# The controller's Levenberg-Marquardt steps are full Gauss-Newton steps through the closed
+# loop, so the last-bit differences of the batched and the unbatched solves grow fast:
+# measured (seed 7/8, this test's untrained predictor, robots still driving off) 7e-14 after
+# one update, 2e-8 after two, and at the third a member's accept/reject can flip; with an
+# identified predictor 7e-9 after five. So the stated tolerance holds for the first update;
+# the first-order controller recipe is held to it for five (test below).
+LM_CONTROLLER_UPDATES = 1
+
+
 @pytest.mark.parametrize("stage", STAGES)
 def test_first_updates_of_a_member_are_the_single_runs(stage):
-    # the default recipe: Levenberg-Marquardt, then Adam, then Adam through the predictor
+    # the default recipe: Levenberg-Marquardt, then Adam, then Levenberg-Marquardt through the predictor
     parts, rc = _setup()
-    w, h = _first_updates(parts, rc, stage)
+    w, h = _first_updates(parts, rc, stage, epochs=LM_CONTROLLER_UPDATES if stage == "controller" else 5)
     assert w <= STEP_REL[torch.float64] and h <= STEP_REL[torch.float64], (w, h)
 
 
@@ -155,10 +164,13 @@ VARIANTS = {
     # the paper's pose inputs (the default is cos/sin of the heading) and other activations
     "pose-tanh": ("predictor.features=pose", "predictor.activation=tanh", "controller.model.activation=tanh"),
     # the H-step loss through the plant's own Jacobian
-    "horizon-plant": ("controller.horizon=2", "jacobian=plant"),
+    "horizon-plant": ("controller.horizon=2", "jacobian=plant", "controller/optimizer=adam", "controller.lr=0.015",
+                      "controller.updates_per_epoch=20"),
     # absolute-pose inputs, the literal frame, float32
     "paper-inputs-float32": ("controller.model.inputs=paper", "controller.frame=literal", "dtype=float32",
                              "controller/optimizer=adam", "controller.lr=0.015", "controller.updates_per_epoch=20"),
+    # a first-order controller optimiser through the predictor (five updates)
+    "adam-controller": ("controller/optimizer=adam", "controller.lr=0.015", "controller.updates_per_epoch=20"),
     # other predictors: their populations are batched too
     "gru": ("predictor=gru",),
     "narx": ("predictor=narx",),
@@ -169,7 +181,8 @@ VARIANTS = {
 def test_first_updates_of_a_member_are_the_single_runs_for_other_variants(variant):
     parts, rc = _setup(*VARIANTS[variant])
     tol = STEP_REL[rc.torch_dtype]
-    stages = {"per-pattern-sgd": STAGES, "paper-inputs-float32": STAGES, "horizon-plant": ["controller"]}.get(
+    stages = {"per-pattern-sgd": STAGES, "paper-inputs-float32": STAGES, "horizon-plant": ["controller"],
+              "adam-controller": ["controller"]}.get(
         variant, ["series_parallel", "parallel"])
     for stage in stages:
         epochs, t = (1 if variant == "per-pattern-sgd" else 5), tol
@@ -201,7 +214,10 @@ def test_member_that_reaches_stop_at_mse_stops_alone():
     # a threshold some members reach before others: each stops at its own epoch, with its
     # single run's weights and numbers (the controllers train through predictors identified
     # by the single runs, the same ones for the population and for each single run)
-    parts, rc = _setup("controller.epochs=8", population=3, seed=4)
+    # (the first-order recipe: this checks the per-member stopping, not the optimiser)
+    parts, rc = _setup("controller.epochs=8", "controller/optimizer=adam", "controller.lr=0.015", "controller.horizon=1",
+                       "controller.updates_per_epoch=20", "controller.schedule=cosine", "controller.lr_final=0.02",
+                       population=3, seed=4)
     trained = {}
     for s in rc.seeds:
         p = Members([build_member(parts, rc, s).predictors[0]])
