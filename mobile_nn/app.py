@@ -22,6 +22,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write_bytes, load_checkpoint
+from .checks import is_int, is_real, reals
 from .comparison import Case, compare, summarise, write_comparison
 from .config import DTYPES, ControllerTraining, RunConfig
 from .control import FRAMES, JACOBIANS
@@ -110,23 +111,46 @@ def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> No
         GlobalHydra.instance().clear()
 
 
-def _require_positive(cfg: DictConfig, key: str, integer: bool = False, allow_zero: bool = False,
-                      at_most: float | None = None) -> None:
-    v = OmegaConf.select(cfg, key)
-    try:  # math.isfinite raises OverflowError for an int beyond the float range
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
-            v >= 0 if allow_zero else v > 0)
-    except OverflowError:
-        ok = False
-    if integer:
-        ok = ok and float(v).is_integer() and v < 2 ** 31
-    if at_most is not None:
-        ok = ok and v <= at_most
-    if not ok:
-        what = "a non-negative" if allow_zero else "a positive"
-        shown = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
-        bound = "" if at_most is None else f" <= {at_most:g}"
-        raise ConfigError(f"{key}={shown!r}: must be {what} {'integer' if integer else 'finite number'}{bound}")
+_ABSENT = object()
+MAX_UNITS = 4096  # a hidden-by-hidden matrix of this size is already 128 MiB
+
+
+def _first_line(e: BaseException) -> str:
+    """The first non-blank line of an error's message (its type's name if it has none)."""
+    return next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
+
+
+def _need(cfg: DictConfig, key: str, ok: Callable[[object], bool], what: str, required: bool = False,
+          optional: bool = False) -> None:
+    """Raise ``ConfigError("<key>=<value>: must be <what>")`` unless ``ok(value)``. An absent
+    key passes unless ``required`` (then it is None); None passes when ``optional``."""
+    v = OmegaConf.select(cfg, key, default=None if required else _ABSENT)
+    if v is _ABSENT or (optional and v is None) or ok(v):
+        return
+    shown = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+    raise ConfigError(f"{key}={shown!r}: must be {what}")
+
+
+def _positive(cfg: DictConfig, key: str, integer: bool = False, zero: bool = False, at_most: float | None = None,
+              required: bool = True, optional: bool = False) -> None:
+    """``key`` must be a positive (``zero``: non-negative) finite number or integer < 2^31."""
+    low = 0 if zero else 1
+
+    def ok(v):
+        return ((is_int(v, low) if integer else is_real(v) and (v >= 0 if zero else v > 0))
+                and (at_most is None or v <= at_most))
+    what = (f"{'a non-negative' if zero else 'a positive'} {'integer' if integer else 'finite number'}"
+            + ("" if at_most is None else f" <= {at_most:g}"))
+    _need(cfg, key, ok, what, required=required and not optional, optional=optional)
+
+
+def _one_of(cfg: DictConfig, key: str, options, required: bool = False, optional: bool = False) -> None:
+    _need(cfg, key, lambda v: isinstance(v, str) and v in options,
+          f"one of {', '.join(options)}" + (" or null" if optional else ""), required, optional)
+
+
+def _flag(cfg: DictConfig, key: str, optional: bool = False) -> None:
+    _need(cfg, key, lambda v: isinstance(v, bool), "true or false", optional=optional)
 
 
 def validate(cfg: DictConfig) -> None:
@@ -136,62 +160,12 @@ def validate(cfg: DictConfig) -> None:
     Keys of the excitation and the trajectory are checked by their classes' own validators
     when :func:`build_parts` builds them, and the stages' optimisers when
     :func:`run_config` builds them (also before any work starts)."""
-
-    absent = object()
-
-    def get(key):
-        return OmegaConf.select(cfg, key, default=absent)
-
-    def show(v):
-        return repr(OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v)
-
-    def real(v):
-        try:
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        except OverflowError:  # an int beyond the float range
-            return False
-
-    def listlike(v):
-        return isinstance(v, (list, tuple)) or OmegaConf.is_list(v)
-
-    def one_of(key, options, optional=False):
-        v = get(key)
-        if v is absent or (optional and v is None):
-            return
-        if not (isinstance(v, str) and v in options):
-            raise ConfigError(f"{key}={show(v)}: must be one of {', '.join(options)}"
-                              + (" or null" if optional else ""))
-
-    def text(key):
-        v = get(key)
-        if v is not absent and not (isinstance(v, str) and v):
-            raise ConfigError(f"{key}={show(v)}: must be a name (a non-empty string)")
-
-    def flag(key):
-        v = get(key)
-        if v is not absent and not isinstance(v, bool):
-            raise ConfigError(f"{key}={show(v)}: must be true or false")
-
-    def positive(key, integer=False, allow_zero=False, optional=False):
-        v = get(key)
-        if v is absent or (optional and v is None):
-            return
-        _require_positive(cfg, key, integer=integer, allow_zero=allow_zero)
-
-    def unit_range(key):
-        v = get(key)
-        if v is absent:
-            return
-        if not (listlike(v) and len(v) == 2 and all(map(real, v)) and 0.0 <= v[0] <= v[1] <= 1.0):
-            raise ConfigError(f"{key}={show(v)}: must be [lo, hi] with 0 <= lo <= hi <= 1")
-
     # every value must resolve (a bad ${...} interpolation would otherwise fail mid-run)
     try:
         OmegaConf.to_container(cfg, resolve=True)
     except Exception as e:
-        first = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
         key = getattr(e, "full_key", None)
-        raise ConfigError(f"{key + ': ' if key else ''}{first}") from None
+        raise ConfigError(f"{key + ': ' if key else ''}{_first_line(e)}") from None
 
     # ---------------------------------------------------------------- run settings
     obj = cfg.get("objective", "tracking.mse")
@@ -204,74 +178,50 @@ def validate(cfg: DictConfig) -> None:
         if isinstance(kind, str) and kind in classical:
             raise ConfigError(f"controller={kind!r} is a classical controller and needs no training; "
                               f"run it with scripts/evaluate.py controller={kind}")
-        raise ConfigError(f"controller.kind={show(kind)}: must be 'neural' to train "
+        raise ConfigError(f"controller.kind={kind!r}: must be 'neural' to train "
                           f"(classical controllers {', '.join(classical)} run in scripts/evaluate.py)")
-    seed = cfg.get("seed")
-    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2 ** 63:
-        raise ConfigError(f"seed={show(seed)}: must be a non-negative integer")
-    if not (isinstance(cfg.get("dtype"), str) and cfg.get("dtype") in DTYPES):
-        raise ConfigError(f"dtype={show(cfg.get('dtype'))}: must be one of {list(DTYPES)}")
-    _require_positive(cfg, "threads", integer=True)
-    positive("population", integer=True)
-    _require_positive(cfg, "validation_sequences", integer=True)
-    positive("checkpoint.every", integer=True, allow_zero=True)
-    flag("progress")
-    flag("figures")
-    kill = get("debug.kill_after")
-    if kill is not absent and kill is not None:
-        stage, _, epoch = str(kill).partition(":") if isinstance(kill, str) else ("", "", "")
-        if stage not in ("series_parallel", "parallel", "controller") or not epoch.isdigit():
-            raise ConfigError(f"debug.kill_after={show(kill)}: must be null or '<stage>:<epoch>' with stage "
-                              f"series_parallel, parallel or controller and epoch an integer >= 0")
+    _need(cfg, "seed", lambda v: type(v) is int and 0 <= v < 2 ** 63, "a non-negative integer", required=True)
+    _one_of(cfg, "dtype", DTYPES, required=True)
+    _need(cfg, "debug.kill_after", lambda v: isinstance(v, str) and re.fullmatch(
+        r"(series_parallel|parallel|controller):\d+", v), "null or '<stage>:<epoch>' with stage series_parallel, "
+          "parallel or controller and epoch an integer >= 0", optional=True)
+    # controller.adapt*: used by scripts/evaluate.py, checked here so that a run's config.yaml is valid as a whole
+    for key in ("progress", "figures", "controller.adapt"):
+        _flag(cfg, key)
+    for key in ("predictor.name", "predictor.features", "controller.model.name", "controller.model.inputs"):
+        # which feature / input names exist depends on the model (its constructor checks)
+        _need(cfg, key, lambda v: isinstance(v, str) and v, "a name (a non-empty string)")
+    for key, options in (("predictor.activation", ACTIVATIONS), ("predictor.target", ("increment", "absolute")),
+                         ("controller.model.activation", ACTIVATIONS), ("controller.frame", FRAMES),
+                         ("controller.jacobian", JACOBIANS), ("controller.adapt_optimizer", ("adam", "sgd")),
+                         ("controller.adapt_error", ("measured", "model"))):
+        _one_of(cfg, key, options)
 
-    # ---------------------------------------------------------------- robot
-    _require_positive(cfg, "robot.L")
-    _require_positive(cfg, "robot.Ts")
-
-    # ---------------------------------------------------------------- predictor
-    max_units = 4096  # a hidden-by-hidden matrix of this size is already 128 MiB
-    _require_positive(cfg, "predictor.hidden", integer=True, at_most=max_units)
-    text("predictor.name")
-    one_of("predictor.activation", list(ACTIVATIONS))
-    text("predictor.features")  # which names exist depends on the model (its constructor checks)
-    one_of("predictor.target", ["increment", "absolute"])
-    unit_range("predictor.alpha_range")
-    unit_range("predictor.beta_range")
-    positive("predictor.context_gain_max", optional=True)
-    positive("predictor.init_scale")
-
-    # ---------------------------------------------------------------- excitation (the rest: HybridPRBS)
-    _require_positive(cfg, "excitation.n_patterns", integer=True)
-    _require_positive(cfg, "excitation.n_sequences", integer=True)
-
-    # ---------------------------------------------------------------- controller
-    _require_positive(cfg, "controller.model.hidden", integer=True, at_most=max_units)
-    text("controller.model.name")
-    text("controller.model.inputs")
-    one_of("controller.model.activation", list(ACTIVATIONS))
-    positive("controller.model.init_scale")
-    _require_positive(cfg, "controller.train_periods")
-    _require_positive(cfg, "controller.train_robots", integer=True)
-    positive("controller.horizon", integer=True)
-    positive("controller.smoothness_weight", allow_zero=True)
-    positive("controller.v_max", optional=True)
-    one_of("controller.frame", list(FRAMES))
-    one_of("controller.jacobian", list(JACOBIANS))
-    noise = OmegaConf.select(cfg, "controller.start_noise")
-    if not (listlike(noise) and len(noise) == 3 and all(real(v) and v >= 0 for v in noise)):
-        raise ConfigError(f"controller.start_noise={show(noise)}: must be three non-negative numbers (m, m, rad)")
-    # used by scripts/evaluate.py, checked here too so a run's config.yaml is valid as a whole
-    flag("controller.adapt")
-    positive("controller.adapt_lr")
-    one_of("controller.adapt_optimizer", ["adam", "sgd"])
-    one_of("controller.adapt_error", ["measured", "model"])
+    # ---------------------------------------------------------------- numbers (the rest of excitation: HybridPRBS)
+    for key in ("threads", "validation_sequences", "excitation.n_patterns", "excitation.n_sequences",
+                "controller.train_robots"):
+        _positive(cfg, key, integer=True)
+    for key in ("population", "controller.horizon", "identification.restarts", "identification.restart_epochs"):
+        _positive(cfg, key, integer=True, required=False)
+    for key in ("predictor.hidden", "controller.model.hidden"):
+        _positive(cfg, key, integer=True, at_most=MAX_UNITS)
+    for key in ("robot.L", "robot.Ts", "controller.train_periods"):
+        _positive(cfg, key)
+    for key in ("predictor.init_scale", "controller.model.init_scale", "controller.adapt_lr"):
+        _positive(cfg, key, required=False)
+    for key in ("predictor.context_gain_max", "controller.v_max"):
+        _positive(cfg, key, optional=True)
+    _positive(cfg, "checkpoint.every", integer=True, zero=True, required=False)
+    _positive(cfg, "controller.smoothness_weight", zero=True, required=False)
+    for key in ("predictor.alpha_range", "predictor.beta_range"):
+        _need(cfg, key, lambda v: reals(v, 2) and 0.0 <= v[0] <= v[1] <= 1.0, "[lo, hi] with 0 <= lo <= hi <= 1")
+    _need(cfg, "controller.start_noise", lambda v: reals(v, 3) and min(v) >= 0,
+          "three non-negative numbers (m, m, rad)", required=True)
 
     # ---------------------------------------------------------------- training stages
-    positive("identification.restarts", integer=True)
-    positive("identification.restart_epochs", integer=True)
     for stage in STAGES:
-        _require_positive(cfg, f"{stage}.epochs", integer=True, allow_zero=True)
-        _require_positive(cfg, f"{stage}.lr")
+        _positive(cfg, f"{stage}.epochs", integer=True, zero=True)
+        _positive(cfg, f"{stage}.lr")
         stage_config(cfg, stage, population=int(cfg.get("population", 1) or 1))
 
 
@@ -281,18 +231,16 @@ STAGES = ("identification.series_parallel", "identification.parallel", "controll
 def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
     """The training stage at ``key``, its optimiser built from its ``_target_`` node and
     tried on a dummy parameter, so a bad class or argument fails here in one line."""
+    _need(cfg, f"{key}.optimizer", lambda v: OmegaConf.is_dict(v) and "_target_" in v,
+          "a node with _target_ and _partial_: true, e.g. {_target_: torch.optim.Adam, _partial_: true}",
+          required=True)
     d = OmegaConf.select(cfg, key)
-    node = d.get("optimizer")
-    if not (OmegaConf.is_dict(node) and "_target_" in node):
-        shown = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
-        raise ConfigError(f"{key}.optimizer={shown!r}: must be a node with _target_ and _partial_: true, e.g. "
-                          f"{{_target_: torch.optim.Adam, _partial_: true}}")
+    node = d.optimizer
     try:
         factory = instantiate(node, _partial_=True)
         probe = factory([torch.zeros(1, requires_grad=True)], lr=float(d.get("lr", 1.0)))
     except Exception as e:  # InstantiationException wraps the class's own error
-        cause = e.__cause__ or e
-        first = (str(cause).strip().splitlines() or [type(cause).__name__])[0]
+        first = _first_line(e.__cause__ or e)
         # name the node's keys the message is about (the class's arguments, or its _target_)
         named = sorted((first.find(str(k)), f"{key}.optimizer.{k}") for k in node if k not in ("_target_", "_partial_")
                        and re.search(rf"\b{re.escape(str(k))}\b", first))
@@ -347,14 +295,7 @@ def run_config(cfg: DictConfig) -> RunConfig:
 
 def build_parts(cfg: DictConfig):
     """Instantiate robot, excitation, trajectory and the model factories."""
-
-    def build(key):
-        try:
-            return instantiate(OmegaConf.select(cfg, key), _convert_="all")
-        except Exception as e:  # InstantiationException wraps the constructor's own error
-            cause = e.__cause__ or e
-            raise ConfigError(f"{key}: {cause}") from None
-
+    build = lambda key: _instantiate(cfg, key)  # noqa: E731
     parts = Parts(robot=build("robot"), excitation=build("excitation"), trajectory=build("trajectory"),
                   make_predictor=build("predictor"), make_controller=build("controller.model"))
     # build once to surface constructor errors (sizes, names) before any work starts
@@ -389,26 +330,19 @@ def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False
     before = file_stamp(Path(out_dir) / "metrics.json") if multirun else None
     try:
         return fn()
-    except ConfigError as e:
+    except (ConfigError, CheckpointError, Diverged) as e:
+        config = isinstance(e, ConfigError)
         if multirun:
-            record_failure(out_dir, "config_error", str(e), since=before)
-        else:
+            status = "config_error" if config else "diverged" if isinstance(e, Diverged) else "error"
+            record_failure(out_dir, status, str(e), since=before)
+        elif config:
             _cleanup_empty_run(out_dir)
         if full:
             raise
         print(f"error: {e}", file=sys.stderr)
         if multirun:
             return math.inf
-        sys.exit(2)
-    except (CheckpointError, Diverged) as e:
-        if multirun:
-            record_failure(out_dir, "diverged" if isinstance(e, Diverged) else "error", str(e), since=before)
-        if full:
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        if multirun:
-            return math.inf
-        sys.exit(3)
+        sys.exit(2 if config else 3)
     except Exception as e:  # unexpected: a single run shows the traceback; a sweep job is recorded
         if not multirun:
             raise
@@ -449,10 +383,8 @@ def _instantiate(cfg: DictConfig, key: str):
         raise ConfigError(f"{key} is missing")
     try:
         return instantiate(node, _convert_="all")
-    except Exception as e:
-        cause = e.__cause__ or e
-        msg = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
-        raise ConfigError(f"{key}: {msg}") from None
+    except Exception as e:  # InstantiationException wraps the constructor's own error
+        raise ConfigError(f"{key}: {_first_line(e.__cause__ or e)}") from None
 
 
 def load_run_models(run_dir: str | Path):
@@ -477,11 +409,9 @@ def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "
         if run_dir is None:
             raise ConfigError("run=null: the neural controller needs run=<training run dir>")
         predictor, controller = load_run_models(run_dir)
-        lr = ccfg.get("adapt_lr", 0.01)
-        if not (isinstance(lr, (int, float)) and not isinstance(lr, bool) and math.isfinite(lr) and lr > 0):
-            raise ConfigError(f"{key}.adapt_lr={lr!r}: must be a positive number")
-        try:
-            return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)), adapt_lr=float(lr),
+        try:  # NeuralTracker checks its arguments
+            return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)),
+                                 adapt_lr=ccfg.get("adapt_lr", 0.01),
                                  adapt_optimizer=ccfg.get("adapt_optimizer", "sgd"),
                                  frame=ccfg.get("frame", "exact"), name=name,
                                  adapt_error=ccfg.get("adapt_error", "measured"))
@@ -496,20 +426,15 @@ def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "
 def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     """What ``scripts/evaluate.py`` runs; returns tracking.mse."""
     out = Path(out_dir)
-    if cfg.get("dtype") not in DTYPES:
-        raise ConfigError(f"dtype={cfg.get('dtype')!r}: must be one of {list(DTYPES)}")
-    _require_positive(cfg, "robot.L")
-    _require_positive(cfg, "robot.Ts")
-    _require_positive(cfg, "threads", integer=True)
-    for flag in ("progress", "figures", "animate", "controller.adapt"):
-        v = OmegaConf.select(cfg, flag)
-        if v is not None and not isinstance(v, bool):
-            raise ConfigError(f"{flag}={v!r}: must be true or false")
-    for key, allowed in (("controller.frame", ("exact", "literal")), ("controller.adapt_optimizer", ("sgd", "adam")),
+    _one_of(cfg, "dtype", DTYPES, required=True)
+    for key in ("robot.L", "robot.Ts"):
+        _positive(cfg, key)
+    _positive(cfg, "threads", integer=True)
+    for key in ("progress", "figures", "animate", "controller.adapt"):
+        _flag(cfg, key, optional=True)
+    for key, options in (("controller.frame", FRAMES), ("controller.adapt_optimizer", ("sgd", "adam")),
                          ("controller.adapt_error", ("measured", "model"))):
-        v = OmegaConf.select(cfg, key)
-        if v is not None and v not in allowed:
-            raise ConfigError(f"{key}={v!r}: must be one of {', '.join(allowed)}")
+        _one_of(cfg, key, options, optional=True)
     robot = _instantiate(cfg, "robot")
     trajectory = _instantiate(cfg, "trajectory")
     scenario = _instantiate(cfg, "scenario")
@@ -538,7 +463,7 @@ def _compose_train(overrides: list[str]) -> DictConfig:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             return compose("config", overrides=list(overrides))
     except Exception as e:
-        raise ConfigError(f"train_overrides: {str(e).splitlines()[0]}") from None
+        raise ConfigError(f"train_overrides: {_first_line(e)}") from None
     finally:
         GlobalHydra.instance().clear()
 
