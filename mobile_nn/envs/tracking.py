@@ -39,9 +39,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from ..checks import number
+from ..identification import pose_sq_error
 from ..policy import build_trajectory
-from ..robot import Unicycle, robot_frame_error, wrap_angle
-from ..scenarios import Dynamics, Disturbance, Mismatch, Scenario
+from ..robot import Unicycle, robot_frame_error
+from ..scenarios import Scenario
 
 __all__ = ["UnicycleTrackingEnv", "UnicycleTrackingVecEnv", "OBSERVATION", "SCENARIO_KEYS", "parse_scenario"]
 
@@ -61,12 +63,6 @@ _SEED_HIGH = 2 ** 62
 _GUI_BACKENDS = ("macosx", "qtagg", "gtk4agg", "gtk3agg", "tkagg", "wxagg")
 
 
-def _positive(name, v) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-    return float(v)
-
-
 def _plain(v):
     """Mappings (e.g. an OmegaConf DictConfig) -> dicts, sequences -> lists, recursively."""
     if isinstance(v, Mapping):
@@ -81,7 +77,8 @@ def parse_scenario(scenario) -> Scenario | None:
     """None, a :class:`~mobile_nn.scenarios.Scenario`, or a mapping of its fields
     (``periods, q0_offset, noise_std, v_max, disturbance, mismatch, dynamics, seed, name``;
     nested mappings for the last three). Unknown keys and bad values raise ``ValueError``
-    naming the key. A ``_target_`` key is accepted only if it names the Scenario class."""
+    naming the key (Scenario checks its values). A ``_target_`` key is accepted only if it
+    names the Scenario class."""
     if scenario is None or isinstance(scenario, Scenario):
         return scenario
     if not isinstance(scenario, Mapping):
@@ -93,21 +90,7 @@ def parse_scenario(scenario) -> Scenario | None:
     unknown = sorted(map(str, set(d) - set(SCENARIO_KEYS)))
     if unknown:
         raise ValueError(f"unknown scenario keys {unknown}; supported: {', '.join(SCENARIO_KEYS)}")
-    seed = d.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ValueError(f"scenario.seed must be an integer, got {seed!r}")
-    for key, cls in (("disturbance", Disturbance), ("mismatch", Mismatch), ("dynamics", Dynamics)):
-        if key in d and not isinstance(d[key], (dict, cls)):
-            raise ValueError(f"scenario.{key} must be a mapping, got {d[key]!r}")
-    try:
-        return Scenario(**d)
-    except TypeError:  # a value of the wrong type that Scenario did not catch: find its key
-        for key in d:
-            try:
-                Scenario(**{key: d[key]})
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"scenario.{key}: bad value {d[key]!r} ({e})") from None
-        raise
+    return Scenario(**d)
 
 
 def _start_noise(v) -> np.ndarray:
@@ -208,7 +191,7 @@ class _Tracking:
         raw_has_periods = isinstance(scenario, Scenario) or (isinstance(scenario, Mapping) and "periods" in scenario)
         self.scenario = parse_scenario(scenario)
         if periods is not None:
-            periods = _positive("periods", periods)
+            periods = number("periods", periods, 0, strict=True)
         if self.scenario is None:
             self.scenario = Scenario(periods=1.0 if periods is None else periods)
         elif not raw_has_periods:  # a mapping without `periods`: the argument (or 1) sets it
@@ -219,7 +202,7 @@ class _Tracking:
         self.trajectory = build_trajectory("lemniscate" if trajectory is None else trajectory)
         self.robot = Unicycle(L=float(L), Ts=float(Ts))  # nominal: what a controller is told
         self.true_plant = self.scenario.true_plant(self.robot)
-        self.v_max = _positive("v_max", v_max)
+        self.v_max = number("v_max", v_max, 0, strict=True)
         self.start_noise = _start_noise(start_noise)
         self.n_steps = max(1, int(round(float(self.scenario.periods) * self.trajectory.period / self.robot.Ts)))
         if max_episode_steps is not None and max_episode_steps != -1:  # -1: no limit, as gymnasium.make
@@ -284,9 +267,7 @@ class _Tracking:
         return u.clamp(-self.bound, self.bound) * (self.v_max / self.bound)
 
     def reward(self, q: torch.Tensor, k: torch.Tensor) -> np.ndarray:
-        d = self.ref.q_ext[k] - q
-        sq = d[..., 0] ** 2 + d[..., 1] ** 2 + wrap_angle(d[..., 2]) ** 2
-        return (-sq).numpy()
+        return (-pose_sq_error(self.ref.q_ext[k], q)).numpy()
 
     def info(self, q, q_meas, k, u_cmd=None, u=None) -> dict[str, np.ndarray]:
         out = {"k": k.numpy().copy(), "t": k.numpy() * self.robot.Ts, "pose": q.numpy().copy(),
@@ -321,7 +302,8 @@ class _CoreView:
             raise RuntimeError("call reset() first")
         return q if isinstance(self, VectorEnv) else q[0]
 
-    def _init_render(self, render_mode, normalize_actions) -> None:
+    def _setup(self, n: int, render_mode, normalize_actions, *core_args, **core_kwargs) -> None:
+        """Check the arguments, build the core and the (not yet reset) state of ``n`` robots."""
         if not isinstance(normalize_actions, (bool, np.bool_)):
             raise ValueError(f"normalize_actions must be True or False, got {normalize_actions!r}")
         if render_mode is not None and render_mode not in RENDER_MODES:
@@ -329,6 +311,19 @@ class _CoreView:
         self.render_mode = render_mode
         self._renderer: _Renderer | None = None
         self._trails: list[list[np.ndarray]] = []  # each robot's true poses since its reset, when rendering
+        self._core = _Tracking(*core_args, normalize_actions=normalize_actions, **core_kwargs)
+        self._q: torch.Tensor | None = None
+        self._q_meas: torch.Tensor | None = None
+        self._acts: list = []
+        self._k = torch.zeros(n, dtype=torch.long)
+
+    def _start(self, rngs: list[np.random.Generator]) -> None:
+        """Start robot i afresh from generator ``rngs[i]``."""
+        q, acts, q_meas = zip(*(self._core.start(rng) for rng in rngs))
+        self._q, self._acts, self._q_meas = torch.stack(q), list(acts), torch.stack(q_meas)
+        self._k = torch.zeros(len(rngs), dtype=torch.long)
+        self._trails = [[] for _ in rngs]
+        self._record(self._q)
 
     def _record(self, q: torch.Tensor, restarted=None) -> None:
         if self.render_mode is None:  # the trails cost nothing when nothing renders
@@ -394,14 +389,8 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
     def __init__(self, trajectory=None, scenario=None, Ts: float = 0.1, L: float = 0.306,
                  periods: float | None = None, v_max: float = DEFAULT_V_MAX, start_noise=None,
                  normalize_actions: bool = False, render_mode: str | None = None):
-        self._init_render(render_mode, normalize_actions)
-        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max, start_noise, normalize_actions)
-        self.observation_space = self._core.observation_space
-        self.action_space = self._core.action_space
-        self._q: torch.Tensor | None = None
-        self._q_meas: torch.Tensor | None = None
-        self._acts: list = []
-        self._k = torch.zeros(1, dtype=torch.long)
+        self._setup(1, render_mode, normalize_actions, trajectory, scenario, Ts, L, periods, v_max, start_noise)
+        self.observation_space, self.action_space = self._core.observation_space, self._core.action_space
 
     # ------------------------------------------------------------------ state
     @property
@@ -417,11 +406,7 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        q, act, qm = self._core.start(self.np_random)
-        self._q, self._q_meas, self._acts = q[None], qm[None], [act]
-        self._k = torch.zeros(1, dtype=torch.long)
-        self._trails = [[]]
-        self._record(self._q)
+        self._start([self.np_random])
         return self._core.observation(self._q_meas, self._k)[0], self._info()
 
     def step(self, action):
@@ -471,19 +456,14 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
                  max_episode_steps: int | None = None):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        self._init_render(render_mode, normalize_actions)
-        self._core = _Tracking(trajectory, scenario, Ts, L, periods, v_max, start_noise, normalize_actions,
-                               max_episode_steps)
+        self._setup(num_envs, render_mode, normalize_actions, trajectory, scenario, Ts, L, periods, v_max,
+                    start_noise, max_episode_steps=max_episode_steps)
         self.num_envs = num_envs
         self.single_observation_space = self._core.observation_space
         self.single_action_space = self._core.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self._q: torch.Tensor | None = None
-        self._q_meas: torch.Tensor | None = None
-        self._acts: list = []
         self._rngs: list[np.random.Generator] | None = None
-        self._k = torch.zeros(num_envs, dtype=torch.long)
         self._autoreset = np.zeros(num_envs, dtype=bool)
 
     @property
@@ -508,14 +488,8 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
         self._seed(seed)
-        starts = [self._core.start(rng) for rng in self._rngs]
-        self._q = torch.stack([s[0] for s in starts])
-        self._acts = [s[1] for s in starts]
-        self._q_meas = torch.stack([s[2] for s in starts])
-        self._k = torch.zeros(self.num_envs, dtype=torch.long)
+        self._start(self._rngs)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        self._trails = [[] for _ in range(self.num_envs)]
-        self._record(self._q)
         return self._core.observation(self._q_meas, self._k), self._core.info(self._q, self._q_meas, self._k)
 
     def step(self, actions):
