@@ -8,6 +8,7 @@ from typing import Any, Callable
 
 import torch
 
+from .checks import is_real
 from .errors import Diverged
 
 __all__ = ["StageConfig", "make_optimizer", "lr_at", "check_finite"]
@@ -55,32 +56,22 @@ class StageConfig:
     stop_at_mse: float | None = None
 
     def __post_init__(self):
-        def number(v):  # a real number, not a bool or a string (ValueError below, never TypeError)
-            return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-        if not (isinstance(self.epochs, int) and not isinstance(self.epochs, bool) and self.epochs >= 0):
-            raise ValueError(f"epochs must be a non-negative integer, got {self.epochs!r}")
-        if not (number(self.lr) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
-        if not callable(self.optimizer):
-            raise ValueError(f"optimizer must be an optimiser factory (_target_ + _partial_), got {self.optimizer!r}")
-        if self.mode not in ("batched", "per_pattern"):
-            raise ValueError(f"mode must be 'batched' or 'per_pattern', got {self.mode!r}")
-        if self.gradient not in GRADIENTS:
-            raise ValueError(f"gradient must be one of {GRADIENTS}, got {self.gradient!r}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
-        if not (number(self.lr_final) and math.isfinite(self.lr_final) and 0 < self.lr_final <= 1):
-            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final!r}")
-        if not (isinstance(self.updates_per_epoch, int) and not isinstance(self.updates_per_epoch, bool)
-                and self.updates_per_epoch >= 1):
-            raise ValueError(f"updates_per_epoch must be an integer >= 1, got {self.updates_per_epoch!r}")
-        if not isinstance(self.keep_best, bool):
-            raise ValueError(f"keep_best must be true or false, got {self.keep_best!r}")
-        if self.stop_at_mse is not None and not (
-                isinstance(self.stop_at_mse, (int, float)) and not isinstance(self.stop_at_mse, bool)
-                and math.isfinite(self.stop_at_mse) and self.stop_at_mse > 0):
-            raise ValueError(f"stop_at_mse must be a positive finite number or null, got {self.stop_at_mse!r}")
+        # each test checks the type first: a string gives this ValueError, never a TypeError
+        for key, ok, what in (
+                ("epochs", type(self.epochs) is int and self.epochs >= 0, "a non-negative integer"),
+                ("lr", is_real(self.lr) and self.lr > 0, "a positive finite number"),
+                ("optimizer", callable(self.optimizer), "an optimiser factory (_target_ + _partial_)"),
+                ("mode", self.mode in ("batched", "per_pattern"), "'batched' or 'per_pattern'"),
+                ("gradient", self.gradient in GRADIENTS, f"one of {GRADIENTS}"),
+                ("schedule", self.schedule in SCHEDULES, f"one of {SCHEDULES}"),
+                ("lr_final", is_real(self.lr_final) and 0 < self.lr_final <= 1, "in (0, 1]"),
+                ("updates_per_epoch", type(self.updates_per_epoch) is int and self.updates_per_epoch >= 1,
+                 "an integer >= 1"),
+                ("keep_best", isinstance(self.keep_best, bool), "true or false"),
+                ("stop_at_mse", self.stop_at_mse is None or (is_real(self.stop_at_mse) and self.stop_at_mse > 0),
+                 "a positive finite number or null")):
+            if not ok:
+                raise ValueError(f"{key} must be {what}, got {getattr(self, key)!r}")
 
 
 def _torch_optim(name: str, params, **kw):

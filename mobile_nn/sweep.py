@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections import Counter
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -22,6 +23,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import atomic_write_bytes, write_json
+from .checks import is_real
 
 __all__ = ["objective_value", "file_stamp", "record_failure", "collect_rows", "write_summary",
            "SweepSummary"]
@@ -32,10 +34,7 @@ SUMMARY_METRICS = ("tracking.mse", "tracking.position_rmse")
 
 def _number(v: Any) -> float | None:
     """A finite float, or None (missing, non-numeric, NaN or infinite)."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return None
-    v = float(v)
-    return v if math.isfinite(v) else None
+    return float(v) if is_real(v) else None
 
 
 def objective_value(metrics: dict, key: str = DEFAULT_OBJECTIVE) -> float:
@@ -88,16 +87,9 @@ def record_failure(out_dir: str | Path, status: str, message: str, since: tuple 
 def _job_dirs(sweep_dir: Path) -> list[Path]:
     """Directories under the sweep dir that hold a job: a ``.hydra/`` or a ``metrics.json``
     (any depth, so a ``hydra.sweep.subdir`` with '/' works; submitit's folder is skipped)."""
-    found = set()
-    for marker in ("metrics.json", ".hydra"):
-        for p in sweep_dir.rglob(marker):
-            job = p.parent
-            rel = job.relative_to(sweep_dir)
-            if job == sweep_dir or any(part.startswith(".") for part in rel.parts):
-                continue
-            if marker == ".hydra" and not p.is_dir():
-                continue
-            found.add(job)
+    found = {p.parent for marker in ("metrics.json", ".hydra") for p in sweep_dir.rglob(marker)
+             if p.parent != sweep_dir and (marker != ".hydra" or p.is_dir())
+             and not any(part.startswith(".") for part in p.parent.relative_to(sweep_dir).parts)}
     # drop a directory nested inside another job's directory (e.g. something under tb/)
     jobs = [j for j in found if not any(parent in found for parent in j.parents)]
     return sorted(jobs, key=lambda j: _natural_key(j.relative_to(sweep_dir).as_posix()))
@@ -188,9 +180,7 @@ def write_summary(sweep_dir: str | Path, rows: list[dict], objective: str = DEFA
     json_path, md_path = sweep_dir / "summary.json", sweep_dir / "summary.md"
     write_json(json_path, rows)
 
-    counts: dict[str, int] = {}
-    for r in rows:
-        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    counts = Counter(r["status"] for r in rows)
     lines = [f"# Sweep summary: {sweep_dir}", "",
              f"- objective: `{objective}` ({'maximised' if maximize else 'minimised'}); "
              f"failed or missing jobs have no objective and are listed last",
