@@ -46,13 +46,8 @@ CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
 def group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
     """Config groups and their options, read from the conf/ tree."""
-    out = {}
-    for d in sorted(p for p in conf_dir.rglob("*") if p.is_dir()):
-        rel = d.relative_to(conf_dir).as_posix()
-        opts = sorted(f.stem for f in d.glob("*.yaml"))
-        if opts:
-            out[rel] = opts
-    return out
+    return {d.relative_to(conf_dir).as_posix(): opts for d in sorted(p for p in conf_dir.rglob("*") if p.is_dir())
+            if (opts := sorted(f.stem for f in d.glob("*.yaml")))}
 
 
 def hydra_group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
@@ -94,11 +89,17 @@ def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> No
     ConfigError line (Hydra's own report spans several lines). Sweeps and other flags
     (-m, -c job, --help, ...) are left to Hydra once the group options are checked."""
     check_group_overrides(argv, conf_dir)
-    if any(a.startswith("-") for a in argv):
-        return
+    if not any(a.startswith("-") for a in argv):
+        compose_config(config_name, argv, conf_dir)
+
+
+def compose_config(config_name: str, overrides: list[str], conf_dir: Path = CONF_DIR, what: str = "") -> DictConfig:
+    """The config Hydra composes from ``overrides``; any error as one ConfigError line
+    (prefixed with ``what``)."""
+    GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
-            compose(config_name, overrides=list(argv))
+            return compose(config_name, overrides=list(overrides))
     except Exception as e:  # ConfigCompositionException, OverrideParseException, ...
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
         cause = e.__cause__
@@ -106,7 +107,7 @@ def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> No
         msg = lines[0] if lines else type(e).__name__
         extra = next((ln for ln in detail + lines[1:] if not ln.startswith(("full_key", "object_type",
                                                                               "reference_type", "To append"))), "")
-        raise ConfigError(f"{msg} {extra}".strip()) from None
+        raise ConfigError(f"{what}{msg} {extra}".strip()) from None
     finally:
         GlobalHydra.instance().clear()
 
@@ -392,12 +393,11 @@ def load_run_models(run_dir: str | Path):
     run = Path(run_dir)
     if not run.is_dir():
         raise CheckpointError(f"run={run}: no such run directory")
-    models = []
-    for name in ("predictor.pt", "controller.pt"):
-        models.append(from_checkpoint(load_checkpoint(run / name), run / name))
-    if not isinstance(models[0], Predictor) or not isinstance(models[1], Controller):
+    predictor, controller = (from_checkpoint(load_checkpoint(path), path)
+                             for path in (run / "predictor.pt", run / "controller.pt"))
+    if not (isinstance(predictor, Predictor) and isinstance(controller, Controller)):
         raise CheckpointError(f"run={run}: predictor.pt / controller.pt hold the wrong kinds of model")
-    return models[0], models[1]
+    return predictor, controller
 
 
 def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "controller"):
@@ -409,12 +409,10 @@ def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "
         if run_dir is None:
             raise ConfigError("run=null: the neural controller needs run=<training run dir>")
         predictor, controller = load_run_models(run_dir)
-        try:  # NeuralTracker checks its arguments
-            return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)),
-                                 adapt_lr=ccfg.get("adapt_lr", 0.01),
-                                 adapt_optimizer=ccfg.get("adapt_optimizer", "sgd"),
-                                 frame=ccfg.get("frame", "exact"), name=name,
-                                 adapt_error=ccfg.get("adapt_error", "measured"))
+        try:  # NeuralTracker checks its arguments (the ones not given take its defaults)
+            return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)), name=name,
+                                 **{k: ccfg[k] for k in ("adapt_lr", "adapt_optimizer", "frame", "adapt_error")
+                                    if k in ccfg})
         except ValueError as e:
             raise ConfigError(str(e)) from None
     tracker = _instantiate(cfg, f"{key}.tracker")
@@ -430,11 +428,8 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     for key in ("robot.L", "robot.Ts"):
         _positive(cfg, key)
     _positive(cfg, "threads", integer=True)
-    for key in ("progress", "figures", "animate", "controller.adapt"):
+    for key in ("progress", "figures", "animate", "controller.adapt"):  # the neural one's other keys: make_tracker
         _flag(cfg, key, optional=True)
-    for key, options in (("controller.frame", FRAMES), ("controller.adapt_optimizer", ("sgd", "adam")),
-                         ("controller.adapt_error", ("measured", "model"))):
-        _one_of(cfg, key, options, optional=True)
     robot = _instantiate(cfg, "robot")
     trajectory = _instantiate(cfg, "trajectory")
     scenario = _instantiate(cfg, "scenario")
@@ -457,40 +452,25 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     return float(metrics["tracking.mse"]) if metrics["status"] == "ok" else math.inf
 
 
-def _compose_train(overrides: list[str]) -> DictConfig:
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            return compose("config", overrides=list(overrides))
-    except Exception as e:
-        raise ConfigError(f"train_overrides: {_first_line(e)}") from None
-    finally:
-        GlobalHydra.instance().clear()
-
-
 def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
     """What ``scripts/compare.py`` runs: train missing neural runs, compare, write tables."""
     out = Path(out_dir)
     names = list(cfg.controllers)
     ctrl_dir = CONF_DIR / "controller"
+    known = sorted(["neural", "neural_adaptive"] + [o for o in group_options()["controller"] if o != "mlp"])
     for n in names:
-        if n not in ("neural", "neural_adaptive") and not (ctrl_dir / f"{n}.yaml").is_file():
-            known = sorted(["neural", "neural_adaptive"] + [p.stem for p in ctrl_dir.glob("*.yaml") if p.stem != "mlp"])
+        if n not in known:
             raise ConfigError(f"controllers: unknown controller {n!r}; choose from {', '.join(known)}")
     cases, variant = [], {}
     for s in cfg.scenarios:
         if s not in cfg.scenario_defs:
             raise ConfigError(f"scenarios: unknown scenario {s!r}; defined: {', '.join(cfg.scenario_defs)}")
-        d = cfg.scenario_defs[s]
-        plain = OmegaConf.to_container(d, resolve=True)
-        params = plain.get("params") or {}
+        plain = OmegaConf.to_container(cfg.scenario_defs[s], resolve=True)
         try:
-            traj = get_trajectory(d.trajectory, **params)
-            knobs = plain.get("knobs") or {}
-            sc = Scenario(name=s, **knobs)
+            cases.append(Case(s, get_trajectory(plain.get("trajectory"), **(plain.get("params") or {})),
+                              Scenario(name=s, **(plain.get("knobs") or {}))))
         except (TypeError, ValueError) as e:
             raise ConfigError(f"scenario_defs.{s}: {e}") from None
-        cases.append(Case(s, traj, sc))
         extra = plain.get("train_overrides") or []
         if not (isinstance(extra, list) and all(isinstance(o, str) for o in extra)):
             raise ConfigError(f"scenario_defs.{s}.train_overrides: must be a list of override strings")
@@ -512,14 +492,13 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
             for seed in seeds:
                 if (seed, extra) in runs:
                     continue
-                tcfg = _compose_train([*cfg.train_overrides, *extra, f"seed={seed}", "figures=false",
-                                       f"progress={str(bool(cfg.progress)).lower()}"])
-                validate(tcfg)
+                overrides = [*cfg.train_overrides, *extra, f"seed={seed}", "figures=false",
+                             f"progress={str(bool(cfg.progress)).lower()}"]
+                tcfg = compose_config("config", overrides, what="train_overrides: ")
                 run_dir = out / "train" / f"seed{seed}{tag}"
-                atomic_write_bytes(run_dir / "config.yaml", OmegaConf.to_yaml(tcfg, resolve=True).encode())
                 print(f"training the neural controller, seed {seed}{' ' + ' '.join(extra) if extra else ''} "
                       f"-> {run_dir}", flush=True)
-                run_training(build_parts(tcfg), run_config(tcfg), run_dir)
+                train_main(tcfg, run_dir)
                 runs[seed, extra] = run_dir
 
     root = OmegaConf.create({"robot": OmegaConf.to_container(cfg.robot, resolve=True)})
