@@ -1,4 +1,4 @@
-# Default run: the paper's pipeline with a recipe that works (see README).
+# Default run: the paper's pipeline with a recipe that works (docs/paper.md).
 defaults:
   - _self_
   - robot: unicycle

@@ -1,4 +1,4 @@
-"""Tracking metrics of a closed-loop run (definitions in the README)."""
+"""Tracking metrics of a closed-loop run (definitions in docs/outputs.md)."""
 from __future__ import annotations
 
 import math

@@ -1,6 +1,6 @@
 """Robustness knobs for evaluation: what stands between the controller and the plant.
 
-Order at every sample k (documented in the README):
+Order at every sample k (documented in docs/evaluation.md):
   measured pose  q_meas = q + N(0, noise_std)
   command        u_cmd  = controller(q_meas)
   saturation     clip to |V| <= v_max                    (the motor driver's limit)

@@ -1,4 +1,4 @@
-"""Regenerate the figures shown in the README (docs/figures/) from training runs.
+"""Regenerate the figures shown in the README and the docs (docs/figures/) from training runs.
 
     python scripts/docs_figures.py --run <default training run> --mixed-run <trajectory=mixed run>
 

@@ -1,7 +1,7 @@
 # Kanayama et al. (ICRA 1990) tracking law: a classical baseline, nothing to train.
 #   v = v_r cos(e_theta) + K_x e_x,  omega = omega_r + v_r (K_y e_y + K_theta sin(e_theta))
 # on the robot-frame error e = robot_frame_error(q_r(k), q(k)). Gains tuned once on the
-# paper's lemniscate from q(0) (benchmarks/tune_kanayama.py; README, Baselines).
+# paper's lemniscate from q(0) (benchmarks/tune_kanayama.py; docs/baselines.md).
 kind: kanayama
 tracker:
   _target_: mobile_nn.baselines.Kanayama

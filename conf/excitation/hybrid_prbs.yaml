@@ -1,7 +1,7 @@
 # Hybrid PRBS of section 4: random-amplitude PRBS per wheel + a small fast PRBS.
 _target_: mobile_nn.signals.HybridPRBS
 n_patterns: 125          # samples per sequence (paper: 125)
-n_sequences: 20          # paper: 1 (too little data for a usable Jacobian; see README)
+n_sequences: 20          # paper: 1 (too little data for a usable Jacobian; docs/paper.md)
 level_range: [-0.4, 1.4] # m/s; covers the lemniscate's wheel speeds (about -0.38..1.34)
 hold: [4, 12]            # samples a level is held
 small_amplitude: 0.05    # m/s, the superimposed fast PRBS

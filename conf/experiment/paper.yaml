@@ -1,7 +1,7 @@
 # @package _global_
 # The paper's literal recipe: one 125-pattern excitation, per-pattern SGD at eta = 0.1
 # (1900 series-parallel + 3357 parallel epochs), per-step SGD for the controller over
-# 5329 epochs. Expected to fall short where the README says.
+# 5329 epochs. Expected to fall short where docs/paper.md says.
 defaults:
   - override /identification: paper
   - override /controller/optimizer: sgd
