@@ -188,13 +188,11 @@ class _Tracking:
 
     def __init__(self, trajectory, scenario, Ts, L, periods, v_max, start_noise, normalize_actions=False,
                  max_episode_steps=None, dtype=torch.float64):
-        raw_has_periods = isinstance(scenario, Scenario) or (isinstance(scenario, Mapping) and "periods" in scenario)
-        self.scenario = parse_scenario(scenario)
+        has_periods = isinstance(scenario, Scenario) or (isinstance(scenario, Mapping) and "periods" in scenario)
+        self.scenario = parse_scenario(scenario) or Scenario()
         if periods is not None:
             periods = number("periods", periods, 0, strict=True)
-        if self.scenario is None:
-            self.scenario = Scenario(periods=1.0 if periods is None else periods)
-        elif not raw_has_periods:  # a mapping without `periods`: the argument (or 1) sets it
+        if not has_periods:  # no scenario, or a mapping without `periods`: the argument (or 1) sets it
             self.scenario = dataclasses.replace(self.scenario, periods=1.0 if periods is None else periods)
         elif periods is not None and periods != float(self.scenario.periods):
             raise ValueError(f"periods={periods!r} conflicts with scenario.periods={self.scenario.periods!r}; "
@@ -219,10 +217,8 @@ class _Tracking:
         self.stateless = (not any(float(s) > 0 for s in sc.noise_std) and sc.disturbance.kind != "random"
                           and sc.dynamics.kind == "none")
         self.shared = sc.actuation(self.robot, (), dtype) if self.stateless else None
-        inf = np.inf
-        self.observation_space = spaces.Box(low=np.array([-inf, -inf, -np.pi, -inf, -inf], dtype=np.float32),
-                                            high=np.array([inf, inf, np.pi, inf, inf], dtype=np.float32),
-                                            dtype=np.float32)
+        high = np.array([np.inf, np.inf, np.pi, np.inf, np.inf], dtype=np.float32)
+        self.observation_space = spaces.Box(low=-high, high=high, dtype=np.float32)
         self.bound = 1.0 if normalize_actions else self.v_max
         self.action_space = spaces.Box(low=-self.bound, high=self.bound, shape=(2,), dtype=np.float32)
 
@@ -273,8 +269,7 @@ class _Tracking:
         out = {"k": k.numpy().copy(), "t": k.numpy() * self.robot.Ts, "pose": q.numpy().copy(),
                "measured_pose": q_meas.numpy().copy(), "reference_pose": self.ref.q_ext[k].numpy().copy()}
         if u_cmd is not None:
-            out["command"] = u_cmd.numpy().copy()
-            out["applied"] = u.numpy().copy()
+            out.update(command=u_cmd.numpy().copy(), applied=u.numpy().copy())
         return out
 
 
@@ -504,8 +499,7 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
         q, q_meas = self._q.clone(), self._q_meas.clone()
         if live:
             li = torch.as_tensor(live)
-            u_l, q_l, qm_l = core.advance([self._acts[i] for i in live], self._q[li], k[li], u_cmd[li])
-            u[li], q[li], q_meas[li] = u_l, q_l, qm_l
+            u[li], q[li], q_meas[li] = core.advance([self._acts[i] for i in live], self._q[li], k[li], u_cmd[li])
         k = k + 1
         for i in np.flatnonzero(again):
             q[i], self._acts[i], q_meas[i] = core.start(self._rngs[i])
