@@ -92,11 +92,9 @@ def _job_dirs(sweep_dir: Path) -> list[Path]:
              and not any(part.startswith(".") for part in p.parent.relative_to(sweep_dir).parts)}
     # drop a directory nested inside another job's directory (e.g. something under tb/)
     jobs = [j for j in found if not any(parent in found for parent in j.parents)]
-    return sorted(jobs, key=lambda j: _natural_key(j.relative_to(sweep_dir).as_posix()))
-
-
-def _natural_key(name: str) -> list:
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+    # natural order: job 10 after job 9
+    return sorted(jobs, key=lambda j: [int(t) if t.isdigit() else t
+                                       for t in re.split(r"(\d+)", j.relative_to(sweep_dir).as_posix())])
 
 
 def _load_yaml(path: Path) -> Any:
@@ -108,34 +106,22 @@ def _load_yaml(path: Path) -> Any:
 
 def _job_row(sweep_dir: Path, job: Path, objective: str, metric_keys: Sequence[str]) -> dict:
     overrides = _load_yaml(job / ".hydra" / "overrides.yaml")
-    overrides = [str(o) for o in overrides] if isinstance(overrides, list) else []
     job_cfg = _load_yaml(job / ".hydra" / "config.yaml")
-    key = objective
     if isinstance(job_cfg, dict) and isinstance(job_cfg.get("objective"), str):
-        key = job_cfg["objective"]  # the objective the job itself used
-    error = None
-    metrics: dict = {}
-    path = job / "metrics.json"
-    if not path.is_file():
-        status, error = "missing", "no metrics.json (the job did not finish, or was not run)"
-    else:
+        objective = job_cfg["objective"]  # the objective the job itself used
+    metrics, status, error = {}, "missing", "no metrics.json (the job did not finish, or was not run)"
+    if (job / "metrics.json").is_file():
         try:
-            loaded = json.loads(path.read_text())
-            if not isinstance(loaded, dict):
+            metrics = json.loads((job / "metrics.json").read_text())
+            if not isinstance(metrics, dict):
                 raise ValueError("not a JSON object")
-            metrics = loaded
-            status = str(metrics.get("status", "unknown"))
-            error = metrics.get("error")
+            status, error = str(metrics.get("status", "unknown")), metrics.get("error")
         except (OSError, ValueError) as e:
-            status, error = "unreadable", f"metrics.json: {e}"
-    row = {
-        "job": job.relative_to(sweep_dir).as_posix(),
-        "overrides": overrides,
-        "objective": _number(objective_value(metrics, key)) if metrics else None,
-        "status": status,
-    }
-    for k in metric_keys:
-        row[k] = _number(metrics.get(k))
+            metrics, status, error = {}, "unreadable", f"metrics.json: {e}"
+    row = {"job": job.relative_to(sweep_dir).as_posix(),
+           "overrides": [str(o) for o in overrides] if isinstance(overrides, list) else [],
+           "objective": _number(objective_value(metrics, objective)) if metrics else None, "status": status,
+           **{k: _number(metrics.get(k)) for k in metric_keys}}
     if error is not None:
         row["error"] = str(error)
     return row
@@ -160,15 +146,7 @@ def collect_rows(sweep_dir: str | Path, objective: str = DEFAULT_OBJECTIVE,
 
 
 def _fmt(v: Any) -> str:
-    if v is None:
-        return "—"
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return str(v)
-
-
-def _md_cell(s: str) -> str:
-    return s.replace("|", "\\|").replace("\n", " ")
+    return "—" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v)
 
 
 def write_summary(sweep_dir: str | Path, rows: list[dict], objective: str = DEFAULT_OBJECTIVE,
@@ -193,7 +171,7 @@ def write_summary(sweep_dir: str | Path, rows: list[dict], objective: str = DEFA
         status = r["status"] + (f": {r['error']}" if r.get("error") else "")
         cells = [str(i), f"`{r['job']}`", _fmt(r["objective"]), status,
                  *(_fmt(r.get(k)) for k in metric_keys), " ".join(r["overrides"])]
-        lines.append("| " + " | ".join(_md_cell(c) for c in cells) + " |")
+        lines.append("| " + " | ".join(c.replace("|", "\\|").replace("\n", " ") for c in cells) + " |")
     atomic_write_bytes(md_path, ("\n".join(lines) + "\n").encode())
     return json_path, md_path
 
@@ -212,7 +190,7 @@ class SweepSummary(Callback):
         self.sweep_dir: str | None = None
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-        self.sweep_dir = self._sweep_dir(config)
+        self.sweep_dir = str(OmegaConf.select(config, "hydra.sweep.dir"))
         if "optuna" in str(OmegaConf.select(config, "hydra.sweeper._target_")) and not config.hydra.verbose:
             import optuna  # its own (coloured) console handler; only warnings, through Hydra's logging
 
@@ -221,7 +199,7 @@ class SweepSummary(Callback):
             optuna.logging.enable_propagation()
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
-        sweep_dir = self._sweep_dir(config)
+        sweep_dir = str(OmegaConf.select(config, "hydra.sweep.dir"))
         # ${now:...} in hydra.sweep.dir is cached per config, so this is normally the dir
         # the launcher used; fall back to the one seen at the start if it is not there
         if self.sweep_dir and not Path(sweep_dir).is_dir() and Path(self.sweep_dir).is_dir():
@@ -241,7 +219,3 @@ class SweepSummary(Callback):
                          + (f" ({' '.join(shown)})" if shown else ""))
         lines.append(f"summary: {md_path} (rows: {json_path.name})")
         print("\n".join(lines), flush=True)
-
-    @staticmethod
-    def _sweep_dir(config: DictConfig) -> str:
-        return str(OmegaConf.select(config, "hydra.sweep.dir"))
