@@ -39,7 +39,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..checks import number
+from ..checks import is_list, number
 from ..identification import pose_sq_error
 from ..policy import build_trajectory
 from ..robot import Unicycle, robot_frame_error
@@ -67,8 +67,7 @@ def _plain(v):
     """Mappings (e.g. an OmegaConf DictConfig) -> dicts, sequences -> lists, recursively."""
     if isinstance(v, Mapping):
         return {k: _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)) or (hasattr(v, "__iter__") and hasattr(v, "__len__")
-                                        and not isinstance(v, (str, bytes, dict))):
+    if is_list(v):
         return [_plain(x) for x in v]
     return v
 
@@ -394,9 +393,7 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
 
     def _info(self, u_cmd=None, u=None) -> dict:
         i = self._core.info(self._q, self._q_meas, self._k, u_cmd, u)
-        out = {"k": int(i["k"][0]), "t": float(i["t"][0])}
-        out.update({key: v[0] for key, v in i.items() if key not in out})
-        return out
+        return {key: v[0] for key, v in i.items()} | {"k": int(i["k"][0]), "t": float(i["t"][0])}
 
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
