@@ -99,18 +99,11 @@ def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
     else:
         n_steps = int(round(cc.train_periods * traj.period / robot.Ts))
         ref = ref_train = traj.reference(n_steps, robot.Ts, lookahead=max(8, cc.horizon + 2), dtype=dtype)
-        q0 = torch.tensor(traj.start_pose(), dtype=dtype)
-        q0_train = _start_poses(q0, cc.train_robots, cc.start_noise, g_ctrl)
+        q0 = q0_train = torch.tensor(traj.start_pose(), dtype=dtype)
+        if cc.train_robots > 1:  # the other robots start off q(0) by Gaussian noise (std per component)
+            offsets = torch.randn((cc.train_robots - 1, 3), generator=g_ctrl, dtype=dtype)
+            q0_train = torch.cat((q0[None], q0 + offsets * torch.as_tensor(list(cc.start_noise), dtype=dtype)))
     return Member(seed, data, val, predictors, controller, ref_train, q0_train, ref, q0)
-
-
-def _start_poses(q0: torch.Tensor, n: int, noise, gen: torch.Generator) -> torch.Tensor:
-    """The nominal start pose, plus n-1 copies offset by Gaussian noise (std per component)."""
-    if n <= 1:
-        return q0
-    std = torch.as_tensor(list(noise), dtype=q0.dtype)
-    offsets = torch.randn((n - 1, 3), generator=gen, dtype=q0.dtype) * std
-    return torch.cat((q0[None], q0 + offsets), dim=0)
 
 
 def _stack(xs: list[torch.Tensor], stacked: bool) -> torch.Tensor:
