@@ -5,6 +5,7 @@ then hands the library typed objects (:class:`~mobile_nn.config.RunConfig`, buil
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -102,12 +103,11 @@ def compose_config(config_name: str, overrides: list[str], conf_dir: Path = CONF
             return compose(config_name, overrides=list(overrides))
     except Exception as e:  # ConfigCompositionException, OverrideParseException, ...
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-        cause = e.__cause__
-        detail = [ln.strip() for ln in str(cause).splitlines() if ln.strip()] if cause else []
-        msg = lines[0] if lines else type(e).__name__
+        detail = [ln.strip() for ln in str(e.__cause__ or "").splitlines() if ln.strip()]
+        # the first line and the first that says more (not the fields Hydra appends)
         extra = next((ln for ln in detail + lines[1:] if not ln.startswith(("full_key", "object_type",
                                                                               "reference_type", "To append"))), "")
-        raise ConfigError(f"{what}{msg} {extra}".strip()) from None
+        raise ConfigError(f"{what}{_first_line(e)} {extra}".strip()) from None
     finally:
         GlobalHydra.instance().clear()
 
@@ -505,20 +505,18 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
     mlp = OmegaConf.load(ctrl_dir / "mlp.yaml")
     classical = {n: OmegaConf.load(ctrl_dir / f"{n}.yaml") for n in names if not n.startswith("neural")}
 
-    def factory(name):
-        def make(seed, case):
-            if name in ("neural", "neural_adaptive"):
-                c = OmegaConf.merge(mlp, {"adapt": False},
-                                    cfg.neural_adaptive if name == "neural_adaptive" else {})
-                return make_tracker(OmegaConf.merge(root, {"controller": c}), runs[seed, variant[case.name]], name=name)
-            c = classical[name].copy()
+    def make(name, seed, case):
+        if name.startswith("neural"):
+            run, c = runs[seed, variant[case.name]], OmegaConf.merge(
+                mlp, {"adapt": False}, cfg.neural_adaptive if name == "neural_adaptive" else {})
+        else:
+            run, c = None, classical[name].copy()
             if cfg.tell_classical_v_max and case.scenario.v_max is not None and "v_max" in c.tracker:
                 c.tracker.v_max = case.scenario.v_max
-            return make_tracker(OmegaConf.merge(root, {"controller": c}), None, name=name)
-        return make
+        return make_tracker(OmegaConf.merge(root, {"controller": c}), run, name=name)
 
     robot = _instantiate(cfg, "robot")
-    results, episodes = compare({n: factory(n) for n in names}, cases, seeds, robot,
+    results, episodes = compare({n: functools.partial(make, n) for n in names}, cases, seeds, robot,
                                 progress=(lambda s: print(s, flush=True)) if cfg.progress else None)
     rows = summarise(results)
     header = (f"Controllers on each scenario, mean ± std over seeds {seeds} "

@@ -8,16 +8,10 @@ Importing this package registers ``mobile_nn/UnicycleTracking-v0``::
     env = gymnasium.make("mobile_nn/UnicycleTracking-v0", trajectory="lemniscate",
                          scenario={"noise_std": [0.05, 0.05, 0.1], "v_max": 1.5})
 
-``scenario`` is None, a :class:`mobile_nn.scenarios.Scenario` or a mapping of its fields
-(conf/scenario/*.yaml without ``_target_``): the project's evaluation conditions, with
-``noise_std`` the pose-MEASUREMENT noise. Start-pose noise is the ``start_noise`` argument.
-
-``gymnasium.make_vec("mobile_nn/UnicycleTracking-v0", num_envs=N)`` builds the batched
-:class:`UnicycleTrackingVecEnv` (torch-batched robots, one process).
-
-The registered ``max_episode_steps`` is :data:`DEFAULT_STEPS`, the episode of the defaults
-(one lemniscate period); an env with a longer episode (another trajectory, ``periods``,
-``Ts``) needs ``max_episode_steps=env.unwrapped.n_steps`` (or -1) passed to ``make``.
+The arguments are :class:`UnicycleTrackingEnv`'s; ``gymnasium.make_vec(..., num_envs=N)``
+builds the torch-batched :class:`UnicycleTrackingVecEnv`. The registered ``max_episode_steps`` is
+:data:`DEFAULT_STEPS`, the episode of the defaults (one lemniscate period); a longer episode
+needs ``max_episode_steps=env.unwrapped.n_steps`` (or -1) passed to ``make``.
 """
 try:
     import gymnasium  # noqa: F401
