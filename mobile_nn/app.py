@@ -155,12 +155,9 @@ def _flag(cfg: DictConfig, key: str, optional: bool = False) -> None:
 
 
 def validate(cfg: DictConfig) -> None:
-    """Check every value the run depends on before any work starts; raise ConfigError
-    naming the full key, the value and what is allowed.
-
-    Keys of the excitation and the trajectory are checked by their classes' own validators
-    when :func:`build_parts` builds them, and the stages' optimisers when
-    :func:`run_config` builds them (also before any work starts)."""
+    """Check every value the run depends on before any work starts; raise ConfigError naming
+    the full key, the value and what is allowed. (The excitation's and the trajectory's keys
+    are their classes' to check, in :func:`build_parts`, also before any work starts.)"""
     # every value must resolve (a bad ${...} interpolation would otherwise fail mid-run)
     try:
         OmegaConf.to_container(cfg, resolve=True)
@@ -320,12 +317,10 @@ def _cleanup_empty_run(out_dir: Path) -> None:
 
 
 def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False) -> float:
-    """Run ``fn``; turn known errors into one line on stderr and a non-zero exit (or, in a
-    multirun job, an infinite objective so the sweep goes on).
-
-    In a multirun job every failure, expected or not, is recorded in
-    ``out_dir/metrics.json`` (``status`` config_error | diverged | error, ``error``,
-    ``objective: Infinity``) and the job dir is kept, so the sweep summary lists it."""
+    """Run ``fn``; turn known errors into one line on stderr and a non-zero exit. In a
+    multirun job every failure, expected or not, returns an infinite objective (the sweep
+    goes on) and is recorded in the kept job dir's metrics.json (``status`` config_error |
+    diverged | error, ``error``, ``objective: Infinity``) for the sweep summary."""
 
     full = os.environ.get("HYDRA_FULL_ERROR") == "1"
     before = file_stamp(Path(out_dir) / "metrics.json") if multirun else None

@@ -1,7 +1,5 @@
-"""Typed settings of a training run: what the library below the config edge sees.
-
-:mod:`mobile_nn.app` validates the composed Hydra config once and builds these; nothing
-below it reads a config dict.
+"""Typed settings of a training run: what the library below the config edge sees
+(:mod:`mobile_nn.app` validates the composed config once and builds these).
 """
 from __future__ import annotations
 
@@ -44,8 +42,7 @@ class ControllerTraining:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """One training run (``population`` > 1: that many seeds, ``seed``, ``seed + 1``, ...,
-    trained together as one batched run).
+    """One training run (``population`` > 1: seeds ``seed``, ``seed + 1``, ... as one batch).
 
     Args:
         seed: the first member's seed.

@@ -1,14 +1,11 @@
 """Offline identification of a predictor: series-parallel, then parallel (paper 3.1, 4).
 
-Series-parallel: the measured pose q(k) is the pose input, as when the predictor runs
-beside the real robot. Parallel: the model's own previous output is fed back, a free run
-over the whole sequence. Both minimise eq. 14 with gradients truncated at the recurrent
-state (and, in parallel, at the fed-back pose), as the paper's eq. 15-26 do: the states
-are recorded in a no-gradient pass and then treated as inputs, so one epoch's loss is a
-function of every pattern at once.
-
-One trainer serves one model and a population: it is written for one model, and
-:func:`mobile_nn.members.call` runs it for every member (``vmap`` over stacked weights).
+Series-parallel: the measured pose q(k) is the pose input, as beside the real robot.
+Parallel: the model's own previous output is fed back (a free run). Both minimise eq. 14
+with gradients truncated at the recurrent state (and the fed-back pose), as eq. 15-26 do:
+the states are recorded in a no-gradient pass and then treated as inputs. The trainer is
+written for one model; :func:`mobile_nn.members.call` runs it for every member of a
+population (``vmap`` over stacked weights).
 """
 from __future__ import annotations
 
@@ -81,11 +78,9 @@ def predictor_mse(members: Members, data: ExcitationData, parallel: bool) -> tor
 
 @torch.no_grad()
 def h_step_mse(members: Members, data: ExcitationData, horizon: int = 10) -> torch.Tensor:
-    """The mean, over every start point k of the sequences and the ``horizon`` steps after
-    it, of the free run's squared pose error: from the measured pose q(k) and the context
-    state the predictor reached running beside the robot, fed its own output for
-    ``horizon`` steps (what an H-step controller loss and online adaptation rely on).
-    Per member."""
+    """Per member, the free run's squared pose error, averaged over every start k and the
+    ``horizon`` steps after it: from q(k) and the context state reached beside the robot,
+    fed its own output (what an H-step controller loss and online adaptation rely on)."""
     def mse(p, u, q):
         _, (q_in, *state) = _record(p, u, q, False)
         K = u.shape[-2] - horizon + 1
@@ -119,9 +114,8 @@ class StageResult:
 
     def record(self, mse: list[float], epoch: int, members: Members, keep: bool, stage: str,
                active: list[bool] | None = None) -> None:
-        """Log one epoch's MSE per member, measured for the weights ``members`` hold right
-        now (so a snapshot taken here is of exactly the weights that scored it); members
-        not ``active`` (stopped early) are left as they are."""
+        """Log one epoch's MSE per member, of the weights ``members`` hold now (a snapshot
+        taken here is of exactly the weights that scored it); members not ``active`` are skipped."""
         active = active or [True] * self.n
         mse = [v if a else math.inf for v, a in zip(mse, active)]
         for i, v in enumerate(mse):

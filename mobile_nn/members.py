@@ -1,11 +1,9 @@
 """One model, or a population of models of one architecture, behind one interface.
 
-The trainers are written for one model: a function ``fn(model, *args)``. A population of
-P independently seeded models runs the same function under :func:`torch.func.vmap`, with
-the members' parameters and buffers stacked on a leading dimension
-(:func:`torch.func.stack_module_state` + :func:`torch.func.functional_call`, the PyTorch
-model-ensembling recipe). A single run is not stacked at all: its function is called on
-the module itself, so nothing is paid for the population's machinery.
+The trainers are written for one model, as a function ``fn(model, *args)``. A population
+of P independently seeded models runs it under :func:`torch.func.vmap` with the members'
+tensors stacked on a leading dimension (``stack_module_state`` + ``functional_call``, the
+PyTorch model-ensembling recipe). A single run is not stacked: ``fn`` gets the module itself.
 """
 from __future__ import annotations
 
@@ -110,12 +108,11 @@ class Members:
 
 
 def call(fn: Callable, members: Sequence[Members], *args, in_dims: Sequence[int | None] | int | None = 0):
-    """``fn(*models, *args)`` for every member of ``members`` (which must all be stacked or
-    all be single).
+    """``fn(*models, *args)`` for every member of ``members`` (all stacked, or all single).
 
-    Stacked: ``vmap`` over the members' tensors and over ``args`` along ``in_dims``
-    (0: the arg has a member dimension in front, None: shared by all members); the
-    result has the member dimension in front. Single: a plain call.
+    Stacked: ``vmap`` over the members' tensors and over ``args`` along ``in_dims`` (0: a
+    member dimension in front, None: shared), the result with the member dimension in
+    front. Single: a plain call.
     """
     if not members[0].stacked:
         return fn(*[m.module for m in members], *args)

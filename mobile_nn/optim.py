@@ -30,11 +30,9 @@ class StageConfig:
             and runs ``updates_per_epoch`` iterations per epoch on the whole data.
         mode: ``batched``: updates from the loss of every pattern at once;
             ``per_pattern``: one update per pattern / per control step, the paper's online rule.
-        gradient: identification with ``batched``: ``truncated``: the recurrent state (and,
-            in parallel, the fed-back pose) is recorded in a no-gradient pass and treated as
-            an input, as eq. 15-26 do; ``full``: the gradient of each sequence's loss
-            through its whole recurrence (backpropagation through time: the context units
-            and, in parallel, the fed-back pose).
+        gradient: identification with ``batched``: ``truncated``: the recurrent state (and
+            the fed-back pose) recorded in a no-gradient pass is an input, as in eq. 15-26;
+            ``full``: backpropagation through each sequence's whole recurrence.
         schedule: ``constant`` or ``cosine`` decay of lr to ``lr * lr_final``.
         lr_final: final learning-rate factor of the cosine schedule.
         keep_best: restore the weights of the epoch with the lowest monitored MSE.

@@ -1,11 +1,9 @@
 """A training run as a whole: identification, controller training, evaluation, outputs.
 
 Knows files, knows no Hydra: the entry point hands it built parts, a typed
-:class:`~mobile_nn.config.RunConfig` and the run's output directory.
-
-A population (``population=N``) is this same run, batched: member i is built with seed
-``seed + i`` exactly as a single run with that seed is, the members' tensors are stacked
-(:class:`~mobile_nn.members.Members`), and the same trainers run them under ``vmap``.
+:class:`~mobile_nn.config.RunConfig` and the output directory. A population is this run,
+batched: member i is built exactly as the single run with seed ``seed + i``, the members'
+tensors are stacked (:class:`~mobile_nn.members.Members`) and the trainers run under ``vmap``.
 """
 from __future__ import annotations
 
@@ -72,9 +70,8 @@ class Member:
 
 
 def seed_generators(seed: int, n: int) -> list[torch.Generator]:
-    """Independent torch generators for each random part of a run (excitation,
-    validation data, predictor init, controller init), so changing one part's draws
-    never shifts another's."""
+    """Independent torch generators for each random part of a run (excitation, validation
+    data, predictor init, controller init): one part's draws never shift another's."""
     children = np.random.SeedSequence(int(seed)).spawn(n)
     return [torch.Generator().manual_seed(int(c.generate_state(1, dtype=np.uint64)[0] >> 1))
             for c in children]
@@ -118,11 +115,10 @@ def _data(ds: list[ExcitationData], stacked: bool) -> ExcitationData:
 def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool = False) -> dict:
     """Run identification and controller training, evaluate, write every output.
 
-    Each stage writes crash-safe checkpoints under ``out_dir/checkpoints``; with
-    ``resume=True`` finished stages are loaded and an interrupted one continues from its
-    last checkpoint. Returns the metrics dict (also written to ``out_dir/metrics.json``,
-    with ``status`` ok, diverged or error); a population's holds member 0's metrics plus
-    ``population.*`` (see :func:`write_population`).
+    Each stage writes crash-safe checkpoints under ``out_dir/checkpoints``; ``resume=True``
+    loads finished stages and continues an interrupted one. Returns the metrics (also in
+    ``out_dir/metrics.json``, ``status`` ok, diverged or error); a population's are member
+    0's plus ``population.*`` (see :func:`write_population`).
     """
     out = Path(out_dir)
     t_start = time.perf_counter()
@@ -235,11 +231,10 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
 
 
 def best_starts(ms: list[Member], cfg: RunConfig) -> list[Predictor]:
-    """Multi-start identification: every member's ``restarts`` candidate initial predictors
-    are trained together (one population) for ``restart_epochs`` epochs of the
-    series-parallel stage; each member keeps its candidate with the lowest series-parallel
-    MSE, which the stage then trains on. (Levenberg-Marquardt can sit on a plateau of the
-    loss for tens of epochs from one start and leave it quickly from another.)"""
+    """Multi-start identification: every member's ``restarts`` candidates train together
+    for ``restart_epochs`` series-parallel epochs and each member keeps the one of lowest
+    MSE (Levenberg-Marquardt can sit on a plateau for tens of epochs from one start and
+    leave it quickly from another)."""
     k = cfg.restarts
     cands = Members([p for m in ms for p in m.predictors], stacked=True)
     data = _data([m.data for m in ms for _ in range(k)], stacked=True)
@@ -277,9 +272,8 @@ def predictor_metrics(preds: Members, data: ExcitationData, val: ExcitationData)
 
 def jacobian_metrics(predictor: Predictor, robot: Unicycle, ref: Reference) -> dict:
     """How well the predictor's d q_m / d u, the sensitivity the controller is trained
-    through (eq. 38-41), matches the plant's own along the reference: the relative
-    Frobenius error ||J_pred - J_plant|| / ||J_plant|| per step, with the predictor driven
-    by the reference's wheel speeds from the reference poses. The one-step MSE does not
+    through (eq. 38-41), matches the plant's along the reference (poses and wheel speeds):
+    ||J_pred - J_plant|| / ||J_plant|| (Frobenius) per step. The one-step MSE does not
     measure this, and a controller trained through a wrong sensitivity goes wrong."""
     n = ref.n_steps
     q = ref.q
@@ -299,9 +293,9 @@ def jacobian_metrics(predictor: Predictor, robot: Unicycle, ref: Reference) -> d
 
 def evaluate_controllers(ctrls: Members, preds: Members, robot: Unicycle, ms: list[Member], res: StageResult,
                          per_seed: list[dict]) -> list:
-    """Each trained controller's closed loop from its q(0), with its predictor beside it:
-    adds ``controller.*`` and ``tracking.*`` to ``per_seed``; ``status`` is set to
-    diverged when a rollout is not finite. Returns the rollouts."""
+    """Each trained controller's closed loop from its q(0), its predictor beside it; adds
+    ``controller.*`` and ``tracking.*`` to ``per_seed`` (``status`` diverged when a rollout
+    is not finite) and returns the rollouts."""
     stacked = ctrls.stacked
     ref = ms[0].ref
     def run(c, p, q_ref, q0):
@@ -354,8 +348,8 @@ def write_population(out: Path, seeds: list[int], preds: Members, ctrls: Members
 
 
 def figures(out, logger, robot, data, val, predictor, sp_history, par_history, ctrl_history, ref, ro) -> None:
-    """The paper's figures 5-11 for one member, as PNGs and in TensorBoard, and Fig. 8's
-    free run on a held-out sequence (``val``'s first) beside it."""
+    """The paper's figures 5-11 for one member (PNGs and TensorBoard), with Fig. 8's free
+    run on a held-out sequence beside it."""
     Ts, L = robot.Ts, robot.L
     u0, q0 = data.u[0], data.q[0]
     uv, qv = val.u[0], val.q[0]

@@ -1,14 +1,13 @@
 """Sweeps (``python scripts/train.py -m ...``): a run's objective, the record of a failed
 job, and the end-of-sweep summary.
 
-* :func:`objective_value` is what a job returns to the sweeper: the ``objective`` metric of
-  a run whose status is ``ok``, else ``inf`` (so a failed job ranks last, never first).
-* :func:`record_failure` writes ``<job dir>/metrics.json`` for a job that raised, so every
-  job of a sweep leaves a record (``status``, ``error``, ``objective: Infinity``).
-* :class:`SweepSummary` is a Hydra callback: at the end of a multirun it lists every job of
-  the sweep, best first, in ``<sweep dir>/summary.json`` and ``summary.md``. Enable it with
-  ``hydra/callbacks=summary`` (conf/hydra/callbacks/summary.yaml); ``hparams_search=optuna``
-  enables it by itself.
+* :func:`objective_value`: what a job returns to the sweeper, ``inf`` unless status ``ok``
+  (a failed job ranks last, never first).
+* :func:`record_failure`: ``<job dir>/metrics.json`` for a job that raised, so every job
+  leaves a record (``status``, ``error``, ``objective: Infinity``).
+* :class:`SweepSummary`: a Hydra callback listing every job, best first, in the sweep
+  dir's ``summary.json`` and ``summary.md``; ``hydra/callbacks=summary`` enables it
+  (``hparams_search=optuna`` does by itself).
 """
 from __future__ import annotations
 
@@ -59,11 +58,8 @@ def file_stamp(path: str | Path) -> tuple | None:
 def record_failure(out_dir: str | Path, status: str, message: str, since: tuple | None = None,
                    traceback: str | None = None) -> Path:
     """Write ``out_dir/metrics.json`` for a job that failed with ``status``
-    (``config_error``, ``diverged`` or ``error``).
-
-    If the pipeline already wrote metrics.json during this job (its stamp differs from
-    ``since``), its metrics are kept and the failure is added to them; a stale file from an
-    earlier run in the same directory is replaced.
+    (``config_error``, ``diverged`` or ``error``): added to the metrics the pipeline wrote
+    during this job (its stamp differs from ``since``), else replacing a stale file.
     """
     path = Path(out_dir) / "metrics.json"
     rec: dict = {}
@@ -178,11 +174,8 @@ def write_summary(sweep_dir: str | Path, rows: list[dict], objective: str = DEFA
 
 class SweepSummary(Callback):
     """Hydra callback: at the end of a multirun, write ``summary.json`` and ``summary.md``
-    into the sweep directory, listing every job with its objective, best first, and print
-    the best job and the summary's path. (Also keeps Optuna's info messages off the console
-    unless ``hydra.verbose`` is set.)
-
-    ``metrics``: the metrics.json keys to show per job (besides the objective).
+    (every job with its objective and ``metrics``, best first) into the sweep directory and
+    print the best job; Optuna's info messages stay off the console unless ``hydra.verbose``.
     """
 
     def __init__(self, metrics: Iterable[str] = SUMMARY_METRICS) -> None:

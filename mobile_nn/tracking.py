@@ -1,9 +1,7 @@
-"""One small interface for every tracking controller (neural or classical).
-
-A :class:`TrackingController` is reset at the start of a run and then asked, once per
-sample, for the wheel speeds given the pose it measures; it may learn from what it
-observes afterwards (online adaptation). Evaluation, comparison and the Gymnasium
-environment only ever talk to this interface.
+"""One small interface for every tracking controller (neural or classical): reset at the
+start of a run, then asked once per sample for the wheel speeds given the measured pose,
+it may learn from what it observes afterwards (online adaptation). Evaluation, comparison
+and the Gymnasium environment only ever talk to this interface.
 """
 from __future__ import annotations
 
@@ -21,11 +19,9 @@ __all__ = ["TrackingController", "NeuralTracker"]
 
 
 class TrackingController(abc.ABC):
-    """Base class of every controller that drives the robot along a reference.
-
-    Poses are (..., 3) tensors (a batch of robots is a leading shape) and the returned
-    wheel speeds (..., 2) are what the controller commands, in m/s.
-    """
+    """Base class of every controller that drives the robot along a reference: poses are
+    (..., 3) tensors (a batch of robots is a leading shape), commands (..., 2) wheel speeds
+    in m/s."""
 
     name: str = "controller"
     #: seconds spent inside :meth:`act` (and :meth:`observe`) since the last reset
@@ -64,11 +60,10 @@ class NeuralTracker(TrackingController):
             it drives (one gradient step per sample, the paper's online rule).
         adapt_lr: learning rate of that online rule.
         adapt_optimizer: ``sgd`` (the paper) or ``adam``.
-        adapt_error: ``measured``: the error the robot actually made, q_r(k+1) minus the
-            measured q(k+1), sent back through the predictor's Jacobian d q_m / d u (the
-            predictor supplies only the sensitivity, so errors it does not model, such as a
-            model mismatch or a disturbance, are still corrected); ``model``: eq. 32 as in
-            training, q_r(k+1) - q_m(k+1), which a frozen nominal model cannot see past.
+        adapt_error: ``measured``: the error the robot made, q_r(k+1) minus the measured
+            q(k+1), sent back through the predictor's Jacobian d q_m / d u (so errors it does
+            not model, a mismatch or a disturbance, are still corrected); ``model``: eq. 32
+            as in training, q_r(k+1) - q_m(k+1), which a frozen nominal model cannot see past.
     """
 
     def __init__(self, controller, predictor=None, adapt: bool = False, adapt_lr: float = 0.01,

@@ -13,16 +13,11 @@ in the order of :func:`mobile_nn.evaluation.run_episode`. At sample k:
   reward          r = -(dx^2 + dy^2 + wrap(dtheta)^2),  (dx, dy, dtheta) = q_r(k+1) - q(k+1)
 
 where (ex, ey, etheta) = :func:`~mobile_nn.robot.robot_frame_error` (q_r(k+1), q_meas(k))
-is the error from the measured pose to the *next* reference pose in the (measured) robot
-frame, etheta wrapped to [-pi, pi], and (v_r, omega_r) are the reference's speeds over the
-chord q_r(k) -> q_r(k+1). The reward uses the TRUE pose.
-
-An episode lasts ``scenario.periods`` periods of the trajectory (``periods`` when there
-is no scenario) and ends by truncation; it never terminates. The start pose is the
-trajectory's ``start_pose()`` + ``scenario.q0_offset`` + Gaussian noise of ``start_noise``
-[sx, sy, stheta] drawn from the env's seeded generator. The measurement noise and the
-random disturbance are seeded from the same generator on every reset (``scenario.seed`` is
-not used: ``reset(seed=...)`` decides), so equal reset seeds give equal episodes.
+is the error to the *next* reference pose in the measured robot frame (etheta wrapped) and
+(v_r, omega_r) the reference's speeds over the chord q_r(k) -> q_r(k+1); the reward uses
+the TRUE pose. An episode lasts ``scenario.periods`` periods and ends by truncation (it
+never terminates). ``reset(seed=...)`` seeds the start-pose noise, the measurement noise
+and the random disturbance (``scenario.seed`` is not used): equal seeds, equal episodes.
 """
 from __future__ import annotations
 
@@ -361,7 +356,8 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
             scenario or the scenario mapping has no ``periods``; contradicting an explicit
             ``scenario.periods`` raises ``ValueError``. Default: 1.
         v_max: wheel-speed bound of the commands (m/s); commands are clipped to it.
-        start_noise: optional [sx, sy, stheta], Gaussian start-pose noise drawn on reset.
+        start_noise: optional [sx, sy, stheta], Gaussian noise drawn on reset and added to
+            the start pose, the trajectory's ``start_pose()`` + ``scenario.q0_offset``.
         normalize_actions: False (default): actions are wheel speeds in m/s, the action
             space [-v_max, v_max]^2, what the classical and neural controllers output.
             True: the action space is [-1, 1]^2 (what RL libraries expect) and an action
@@ -422,22 +418,17 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
 class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
     """``num_envs`` robots on the same reference and scenario, stepped together.
 
-    Same arguments, observation, action and reward as :class:`UnicycleTrackingEnv`, with a
-    leading batch axis: observations (N, 5) float32, actions (N, 2) (ndarray or tensor),
-    rewards (N,), terminations/truncations (N,) bool. The plant steps as one torch batch;
-    each robot has its own generator and :class:`~mobile_nn.scenarios.Actuation` (start
-    noise, measurement noise, random disturbance, velocity-loop state), so
-    ``reset(seed=s)`` makes robot i the episode of a single env ``reset(seed=s + i)``
-    (Gymnasium's convention; a list of N seeds seeds the robots one by one).
-    Autoreset is ``next-step`` (Gymnasium's default): the step after a robot's episode
-    ended resets that robot (from its own generator, like ``reset()`` without a seed),
-    ignores its action and returns reward 0; its ``command``/``applied`` rows are NaN.
-    ``pose`` (N, 3, true), ``measured_pose`` (N, 3) and ``k`` (N,) expose the state as
-    tensors; infos hold arrays ``k``, ``t``, ``pose``, ``measured_pose``,
-    ``reference_pose`` and, after a step, ``command`` and ``applied``.
-    ``max_episode_steps`` (what ``gymnasium.make_vec`` passes from the registered spec;
-    None or -1: no limit) truncates episodes longer than it, as ``gymnasium.make``'s
-    TimeLimit does for the single env. ``render()`` draws all robots in one frame.
+    Arguments, observation, action, reward, state and infos as :class:`UnicycleTrackingEnv`,
+    with a leading batch axis N (actions may be an ndarray or a tensor). The plant steps as
+    one torch batch; each robot has its own generator and
+    :class:`~mobile_nn.scenarios.Actuation`, so ``reset(seed=s)`` makes robot i the episode
+    of a single env ``reset(seed=s + i)`` (Gymnasium's convention; a list of N seeds seeds
+    the robots one by one). Autoreset is ``next-step`` (Gymnasium's default): the step after
+    a robot's episode ended resets that robot from its own generator, ignores its action and
+    returns reward 0; its ``command``/``applied`` rows are NaN. ``max_episode_steps`` (what
+    ``gymnasium.make_vec`` passes from the registered spec; None or -1: no limit) truncates
+    longer episodes, as ``gymnasium.make``'s TimeLimit does for the single env.
+    ``render()`` draws all robots in one frame.
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
