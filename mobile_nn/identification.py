@@ -117,14 +117,11 @@ class StageResult:
         """Log one epoch's MSE per member, of the weights ``members`` hold now (a snapshot
         taken here is of exactly the weights that scored it); members not ``active`` are skipped."""
         active = active or [True] * self.n
-        mse = [v if a else math.inf for v, a in zip(mse, active)]
         for i, v in enumerate(mse):
-            if not active[i]:
-                continue
             who = f" (member {i})" if self.n > 1 else ""
-            if not math.isfinite(v):
+            if active[i] and not math.isfinite(v):
                 raise Diverged(stage, epoch, f"MSE became {v}{who}")
-            if v > DIVERGED_ABOVE:
+            if active[i] and v > DIVERGED_ABOVE:
                 raise Diverged(stage, epoch, f"MSE {v:.3g} exceeded {DIVERGED_ABOVE:g} (m^2 + rad^2){who}")
         better = [a and v < b for v, b, a in zip(mse, self.best_mse, active)]
         for i, v in enumerate(mse):
