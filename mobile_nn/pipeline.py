@@ -209,11 +209,12 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
         metrics.update({k: v for k, v in per_seed[0].items() if k != "seed"})
         if stacked:
             metrics["status"] = "ok" if all(m["status"] == "ok" for m in per_seed) else "diverged"
-            metrics.update({"population.size": cfg.population, "population.seeds": cfg.seeds})
-            metrics.update(summarise(per_seed))
-            metrics["population.per_seed"] = per_seed
-    except Exception as e:
-        metrics.update(failure_metrics(e))
+            metrics.update({"population.size": cfg.population, "population.seeds": cfg.seeds,
+                            **summarise(per_seed), "population.per_seed": per_seed})
+    except Exception as e:  # what metrics.json records about a run that stopped
+        metrics.update({"status": "diverged", "diverged.stage": e.stage, "diverged.step": e.step,
+                        "diverged.reason": e.why} if isinstance(e, Diverged)
+                       else {"status": "error", "error": f"{type(e).__name__}: {e}"})
         raise
     finally:
         timing["total"] = time.perf_counter() - t_start
@@ -242,13 +243,6 @@ def best_starts(ms: list[Member], cfg: RunConfig) -> list[Predictor]:
     train_predictor(cands, data, stage, parallel=False, stage="restarts", progress=cfg.progress)
     mse = predictor_mse(cands, data, parallel=False).reshape(len(ms), k)
     return [cands.member(i * k + int(j)) for i, j in enumerate(mse.argmin(-1))]
-
-
-def failure_metrics(e: Exception) -> dict:
-    """What metrics.json records about a run that stopped with ``e``."""
-    if isinstance(e, Diverged):
-        return {"status": "diverged", "diverged.stage": e.stage, "diverged.step": e.step, "diverged.reason": e.why}
-    return {"status": "error", "error": f"{type(e).__name__}: {e}"}
 
 
 def predictor_metrics(preds: Members, data: ExcitationData, val: ExcitationData) -> list[dict]:

@@ -347,31 +347,26 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
         trajectory: a registry name (default ``lemniscate``), a config mapping
             (``{"_target_": ..., **params}`` or ``{"name": ..., **params}``) or a
             :class:`~mobile_nn.trajectories.Trajectory`.
-        scenario: None (nominal), a :class:`~mobile_nn.scenarios.Scenario`, or a mapping of
-            its fields (conf/scenario/*.yaml without ``_target_``). ``noise_std`` is the
-            pose-MEASUREMENT noise, ``v_max`` the wheel-speed saturation of the driver.
-        Ts, L: sample time (s) and nominal wheel base (m); the true plant has
-            ``L * (1 + scenario.mismatch.L)``.
-        periods: episode length in periods of the trajectory, used when there is no
-            scenario or the scenario mapping has no ``periods``; contradicting an explicit
-            ``scenario.periods`` raises ``ValueError``. Default: 1.
+        scenario: None (nominal), a :class:`~mobile_nn.scenarios.Scenario` or a mapping of
+            its fields (``noise_std``: the pose-MEASUREMENT noise, ``v_max``: the driver's
+            wheel-speed saturation).
+        Ts, L: sample time (s) and nominal wheel base (m; the true one has the mismatch).
+        periods: episode length (default 1 period) when the scenario sets none; one that
+            contradicts ``scenario.periods`` raises ``ValueError``.
         v_max: wheel-speed bound of the commands (m/s); commands are clipped to it.
         start_noise: optional [sx, sy, stheta], Gaussian noise drawn on reset and added to
             the start pose, the trajectory's ``start_pose()`` + ``scenario.q0_offset``.
-        normalize_actions: False (default): actions are wheel speeds in m/s, the action
-            space [-v_max, v_max]^2, what the classical and neural controllers output.
-            True: the action space is [-1, 1]^2 (what RL libraries expect) and an action
-            is scaled by ``v_max``.
+        normalize_actions: False (default): actions are wheel speeds in m/s in [-v_max,
+            v_max]^2, what the controllers output; True: [-1, 1]^2 (what RL libraries
+            expect), scaled by ``v_max``.
         render_mode: None, ``"rgb_array"`` (``render()`` returns an (H, W, 3) uint8 frame
-            of the reference, the robot's trail and its body) or ``"human"`` (a matplotlib
-            window updated on every step; where no window can open, a warning and nothing).
+            of the reference, the robot's trail and body) or ``"human"`` (a matplotlib
+            window updated every step; a warning where none can open).
 
-    Attributes: ``pose`` (3,) the TRUE pose (for analysis, or a controller that may cheat),
-    ``measured_pose`` (3,) what the controller should see, ``k`` sample, ``reference`` the
-    sampled :class:`~mobile_nn.trajectories.Reference`, ``scenario``, ``true_plant``.
-    ``info`` holds ``k``, ``t`` (s), ``pose`` (true), ``measured_pose``, ``reference_pose``
-    q_r(k) and, after a step, ``command`` (the clipped action in m/s) and ``applied`` (the
-    wheel speeds the true plant integrated).
+    Attributes: ``pose`` (3,) the TRUE pose, ``measured_pose`` (3,) what the controller
+    should see, ``k`` sample, ``reference`` (sampled), ``scenario``, ``true_plant``. ``info``
+    holds ``k``, ``t`` (s), ``pose``, ``measured_pose``, ``reference_pose`` q_r(k) and, after
+    a step, ``command`` (the clipped action in m/s) and ``applied`` (what the plant integrated).
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10}
