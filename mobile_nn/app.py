@@ -5,6 +5,7 @@ then hands the library typed objects (:class:`~mobile_nn.config.RunConfig`, buil
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
@@ -150,10 +151,6 @@ def _one_of(cfg: DictConfig, key: str, options, required: bool = False, optional
           f"one of {', '.join(options)}" + (" or null" if optional else ""), required, optional)
 
 
-def _flag(cfg: DictConfig, key: str, optional: bool = False) -> None:
-    _need(cfg, key, lambda v: isinstance(v, bool), "true or false", optional=optional)
-
-
 def validate(cfg: DictConfig) -> None:
     """Check every value the run depends on before any work starts; raise ConfigError naming
     the full key, the value and what is allowed. (The excitation's and the trajectory's keys
@@ -185,7 +182,7 @@ def validate(cfg: DictConfig) -> None:
           "parallel or controller and epoch an integer >= 0", optional=True)
     # controller.adapt*: used by scripts/evaluate.py, checked here so that a run's config.yaml is valid as a whole
     for key in ("progress", "figures", "controller.adapt"):
-        _flag(cfg, key)
+        _need(cfg, key, lambda v: isinstance(v, bool), "true or false")
     for key in ("predictor.name", "predictor.features", "controller.model.name", "controller.model.inputs"):
         # which feature / input names exist depends on the model (its constructor checks)
         _need(cfg, key, lambda v: isinstance(v, str) and v, "a name (a non-empty string)")
@@ -271,11 +268,10 @@ def run_config(cfg: DictConfig) -> RunConfig:
     """The validated config as the typed settings the library sees."""
     c = cfg.controller
     population = int(cfg.get("population", 1) or 1)
-    ctrl = ControllerTraining(stage=stage_config(cfg, "controller", population), frame=c.get("frame", "exact"),
-                              jacobian=c.get("jacobian", "predictor"), horizon=int(c.get("horizon", 1)),
-                              smoothness_weight=float(c.get("smoothness_weight", 0.0)),
-                              train_periods=float(c.get("train_periods", 1)), train_robots=int(c.get("train_robots", 1)),
-                              start_noise=tuple(float(v) for v in c.get("start_noise", (0, 0, 0))))
+    # each field from the key of its name, as the type of its default (horizon 2.0 -> 2)
+    ctrl = ControllerTraining(stage=stage_config(cfg, "controller", population), **{
+        f.name: type(f.default)(c.get(f.name, f.default)) for f in dataclasses.fields(ControllerTraining)
+        if f.name != "stage"})
     plain = OmegaConf.to_container(cfg, resolve=True)
     keep = ("seed", "predictor", "controller", "identification", "excitation", "trajectory", "robot")
     return RunConfig(seed=int(cfg.seed), population=population, dtype=cfg.get("dtype", "float64"),
@@ -424,7 +420,7 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
         _positive(cfg, key)
     _positive(cfg, "threads", integer=True)
     for key in ("progress", "figures", "animate", "controller.adapt"):  # the neural one's other keys: make_tracker
-        _flag(cfg, key, optional=True)
+        _need(cfg, key, lambda v: isinstance(v, bool), "true or false", optional=True)
     robot = _instantiate(cfg, "robot")
     trajectory = _instantiate(cfg, "trajectory")
     scenario = _instantiate(cfg, "scenario")

@@ -67,17 +67,16 @@ def run_episode(tracker: TrackingController, plant: Unicycle, ref: Reference, q0
 
 
 def episode_metrics(ep: Episode) -> dict:
-    tm = tracking_metrics(torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q), torch.as_tensor(ep.u),
-                          period_steps=ep.period_steps)
+    """``tracking.*`` of the applied wheel speeds (and effort and smoothness of the commands)
+    and ``status``."""
+    q_ref, q = torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q)
+    tm = tracking_metrics(q_ref, q, torch.as_tensor(ep.u), period_steps=ep.period_steps)
     finite = tm.pop("finite", True)
-    out = {f"tracking.{k}": v for k, v in tm.items()}
-    cmd = tracking_metrics(torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q), torch.as_tensor(ep.u_cmd))
-    out["tracking.command_effort"] = cmd["control_effort"]
-    out["tracking.command_smoothness"] = cmd["control_smoothness"]
-    out["tracking.step_time_s"] = ep.compute_time_s / max(1, len(ep.u))
-    out["tracking.failed_solves"] = ep.failures
-    out["status"] = "ok" if finite else "diverged"
-    return out
+    cmd = tracking_metrics(q_ref, q, torch.as_tensor(ep.u_cmd))
+    return {**{f"tracking.{k}": v for k, v in tm.items()}, "tracking.command_effort": cmd["control_effort"],
+            "tracking.command_smoothness": cmd["control_smoothness"],
+            "tracking.step_time_s": ep.compute_time_s / max(1, len(ep.u)), "tracking.failed_solves": ep.failures,
+            "status": "ok" if finite else "diverged"}
 
 
 def evaluate(tracker: TrackingController, plant: Unicycle, trajectory: Trajectory, scenario: Scenario,
