@@ -305,10 +305,8 @@ def build_parts(cfg: DictConfig):
 
 def _cleanup_empty_run(out_dir: Path) -> None:
     """Remove a run dir that holds nothing but what Hydra wrote before validation failed."""
-    if not out_dir.is_dir():
-        return
-    names = {p.name for p in out_dir.iterdir()}
-    if names <= {".hydra", "train.log", "evaluate.log", "compare.log"}:
+    hydra_only = {".hydra", "train.log", "evaluate.log", "compare.log"}
+    if out_dir.is_dir() and {p.name for p in out_dir.iterdir()} <= hydra_only:
         shutil.rmtree(out_dir, ignore_errors=True)
 
 
@@ -421,9 +419,7 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     _positive(cfg, "threads", integer=True)
     for key in ("progress", "figures", "animate", "controller.adapt"):  # the neural one's other keys: make_tracker
         _need(cfg, key, lambda v: isinstance(v, bool), "true or false", optional=True)
-    robot = _instantiate(cfg, "robot")
-    trajectory = _instantiate(cfg, "trajectory")
-    scenario = _instantiate(cfg, "scenario")
+    robot, trajectory, scenario = (_instantiate(cfg, key) for key in ("robot", "trajectory", "scenario"))
     if getattr(trajectory, "name", "") == "mixed":
         raise ConfigError("trajectory=mixed is for training; evaluate on a named trajectory")
     torch.set_num_threads(int(cfg.get("threads", 1)))

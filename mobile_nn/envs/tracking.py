@@ -475,8 +475,7 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
             raise RuntimeError("call reset() before step()")
         core, n = self._core, self.num_envs
         u_cmd = core.action(actions, n)
-        k = self._k
-        again = self._autoreset
+        k, again = self._k, self._autoreset
         live = [i for i in range(n) if not again[i]]
         u = torch.full((n, 2), math.nan, dtype=core.dtype)
         q, q_meas = self._q.clone(), self._q_meas.clone()
@@ -487,15 +486,13 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
         for i in np.flatnonzero(again):
             q[i], self._acts[i], q_meas[i] = core.start(self._rngs[i])
             k[i] = 0
-        u_cmd = u_cmd.clone()
-        u_cmd[torch.as_tensor(again)] = math.nan
+        u_cmd = u_cmd.masked_fill(torch.as_tensor(again)[:, None], math.nan)
         rewards = core.reward(q, torch.clamp(k, max=core.ref.q_ext.shape[0] - 1)).astype(np.float64)
         truncated = (k >= core.n_steps).numpy()
         rewards[again] = 0.0
         truncated[again] = False
         self._q, self._q_meas, self._k = q, q_meas, k
-        terminated = np.zeros(n, dtype=bool)
         self._record(q, again)
-        self._autoreset = truncated | terminated
-        return (core.observation(q_meas, k), rewards, terminated, truncated.copy(),
+        self._autoreset = truncated.copy()  # the episodes never terminate
+        return (core.observation(q_meas, k), rewards, np.zeros(n, dtype=bool), truncated,
                 core.info(q, q_meas, k, u_cmd, u))
