@@ -359,8 +359,7 @@ def train_main(cfg: DictConfig, out_dir: str | Path) -> float:
         if "debug" in cfg:
             cfg.debug.kill_after = None  # a fault injected into the first attempt is not repeated
     validate(cfg)
-    parts = build_parts(cfg)
-    settings = run_config(cfg)
+    parts, settings = build_parts(cfg), run_config(cfg)
     if resume is None:
         atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
     metrics = run_training(parts, settings, out, resume=resume is not None)

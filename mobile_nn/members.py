@@ -56,7 +56,6 @@ class Members:
             self.params = dict(self.module.named_parameters())
             self.buffers = dict(self.module.named_buffers())
 
-    # ------------------------------------------------------------------ access
     def parameters(self) -> list[torch.Tensor]:
         """The tensors an optimiser updates (stacked (P, ...) in a population)."""
         return list(self.params.values())

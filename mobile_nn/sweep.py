@@ -79,7 +79,6 @@ def record_failure(out_dir: str | Path, status: str, message: str, since: tuple 
     return path
 
 
-# ---------------------------------------------------------------- summary
 def _job_dirs(sweep_dir: Path) -> list[Path]:
     """Directories under the sweep dir that hold a job: a ``.hydra/`` or a ``metrics.json``
     (any depth, so a ``hydra.sweep.subdir`` with '/' works; submitit's folder is skipped)."""
@@ -135,10 +134,9 @@ def collect_rows(sweep_dir: str | Path, objective: str = DEFAULT_OBJECTIVE,
     objective (failed, missing) follow in job order."""
     sweep_dir = Path(sweep_dir)
     rows = [_job_row(sweep_dir, j, objective, metric_keys) for j in _job_dirs(sweep_dir)]
-    scored = [r for r in rows if r["objective"] is not None]
-    rest = [r for r in rows if r["objective"] is None]
-    scored.sort(key=lambda r: -r["objective"] if maximize else r["objective"])  # stable: ties keep job order
-    return scored + rest
+    scored = [r for r in rows if r["objective"] is not None]  # sorted stably: ties keep job order
+    return (sorted(scored, key=lambda r: -r["objective"] if maximize else r["objective"])
+            + [r for r in rows if r["objective"] is None])
 
 
 def _fmt(v: Any) -> str:

@@ -120,6 +120,10 @@ class _Renderer:
     """Matplotlib frames of the reference path, the robots' true trails and their bodies."""
 
     def __init__(self, mode: str, core: "_Tracking", n: int, fps: float):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg  # matplotlib only when rendering
+        from matplotlib.figure import Figure
+        from matplotlib.patches import Polygon
+
         self.mode, self.fps, self.Ts, self.plt, self.fig = mode, fps, core.robot.Ts, None, None
         self.ref = core.ref.q_ext[:, :2].numpy()
         self.body = core.robot.L * np.array([[0.5, 0.0], [-0.3, 0.25], [-0.3, -0.25]])  # nose along the heading
@@ -131,13 +135,8 @@ class _Renderer:
                 return
             self.fig = self.plt.figure("mobile_nn tracking", figsize=(5, 5))
         else:  # off-screen Agg canvas, whatever pyplot's backend is
-            from matplotlib.backends.backend_agg import FigureCanvasAgg
-            from matplotlib.figure import Figure
-
             self.fig = Figure(figsize=(4, 4), dpi=100)
             FigureCanvasAgg(self.fig)
-        from matplotlib.patches import Polygon
-
         ax = self.ax = self.fig.add_subplot()
         ax.plot(*self.ref.T, "k--", lw=1)
         self.target, = ax.plot([], [], "kx")  # q_r(k)
@@ -377,7 +376,6 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
         self._setup(1, render_mode, normalize_actions, trajectory, scenario, Ts, L, periods, v_max, start_noise)
         self.observation_space, self.action_space = self._core.observation_space, self._core.action_space
 
-    # ------------------------------------------------------------------ state
     @property
     def k(self) -> int:
         return int(self._k[0])
@@ -386,7 +384,6 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
         i = self._core.info(self._q, self._q_meas, self._k, u_cmd, u)
         return {key: v[0] for key, v in i.items()} | {"k": int(i["k"][0]), "t": float(i["t"][0])}
 
-    # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._start([self.np_random])
