@@ -122,20 +122,21 @@ def _first_line(e: BaseException) -> str:
     return next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
 
 
-def _need(cfg: DictConfig, key: str, ok: Callable[[object], bool], what: str, required: bool = False,
-          optional: bool = False) -> None:
-    """Raise ``ConfigError("<key>=<value>: must be <what>")`` unless ``ok(value)``. An absent
-    key passes unless ``required`` (then it is None); None passes when ``optional``."""
-    v = OmegaConf.select(cfg, key, default=None if required else _ABSENT)
-    if v is _ABSENT or (optional and v is None) or ok(v):
-        return
-    shown = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
-    raise ConfigError(f"{key}={shown!r}: must be {what}")
+def _need(cfg: DictConfig, keys: str | tuple[str, ...], ok: Callable[[object], bool], what: str,
+          required: bool = False, optional: bool = False) -> None:
+    """Raise ``ConfigError("<key>=<value>: must be <what>")`` unless ``ok(value)``, for each of
+    ``keys``. An absent key passes unless ``required`` (then it is None); None passes when
+    ``optional``."""
+    for key in (keys,) if isinstance(keys, str) else keys:
+        v = OmegaConf.select(cfg, key, default=None if required else _ABSENT)
+        if not (v is _ABSENT or (optional and v is None) or ok(v)):
+            shown = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+            raise ConfigError(f"{key}={shown!r}: must be {what}")
 
 
-def _positive(cfg: DictConfig, key: str, integer: bool = False, zero: bool = False, at_most: float | None = None,
+def _positive(cfg: DictConfig, *keys: str, integer: bool = False, zero: bool = False, at_most: float | None = None,
               required: bool = True, optional: bool = False) -> None:
-    """``key`` must be a positive (``zero``: non-negative) finite number or integer < 2^31."""
+    """Each of ``keys`` must be a positive (``zero``: non-negative) finite number or integer < 2^31."""
     low = 0 if zero else 1
 
     def ok(v):
@@ -143,7 +144,7 @@ def _positive(cfg: DictConfig, key: str, integer: bool = False, zero: bool = Fal
                 and (at_most is None or v <= at_most))
     what = (f"{'a non-negative' if zero else 'a positive'} {'integer' if integer else 'finite number'}"
             + ("" if at_most is None else f" <= {at_most:g}"))
-    _need(cfg, key, ok, what, required=required and not optional, optional=optional)
+    _need(cfg, keys, ok, what, required=required and not optional, optional=optional)
 
 
 def _one_of(cfg: DictConfig, key: str, options, required: bool = False, optional: bool = False) -> None:
@@ -181,11 +182,10 @@ def validate(cfg: DictConfig) -> None:
         r"(series_parallel|parallel|controller):\d+", v), "null or '<stage>:<epoch>' with stage series_parallel, "
           "parallel or controller and epoch an integer >= 0", optional=True)
     # controller.adapt*: used by scripts/evaluate.py, checked here so that a run's config.yaml is valid as a whole
-    for key in ("progress", "figures", "controller.adapt"):
-        _need(cfg, key, lambda v: isinstance(v, bool), "true or false")
-    for key in ("predictor.name", "predictor.features", "controller.model.name", "controller.model.inputs"):
-        # which feature / input names exist depends on the model (its constructor checks)
-        _need(cfg, key, lambda v: isinstance(v, str) and v, "a name (a non-empty string)")
+    _need(cfg, ("progress", "figures", "controller.adapt"), lambda v: isinstance(v, bool), "true or false")
+    # which feature / input names exist depends on the model (its constructor checks)
+    _need(cfg, ("predictor.name", "predictor.features", "controller.model.name", "controller.model.inputs"),
+          lambda v: isinstance(v, str) and v, "a name (a non-empty string)")
     for key, options in (("predictor.activation", ACTIVATIONS), ("predictor.target", ("increment", "absolute")),
                          ("controller.model.activation", ACTIVATIONS), ("controller.frame", FRAMES),
                          ("controller.jacobian", JACOBIANS), ("controller.adapt_optimizer", ("adam", "sgd")),
@@ -193,23 +193,18 @@ def validate(cfg: DictConfig) -> None:
         _one_of(cfg, key, options)
 
     # ---------------------------------------------------------------- numbers (the rest of excitation: HybridPRBS)
-    for key in ("threads", "validation_sequences", "excitation.n_patterns", "excitation.n_sequences",
-                "controller.train_robots"):
-        _positive(cfg, key, integer=True)
-    for key in ("population", "controller.horizon", "identification.restarts", "identification.restart_epochs"):
-        _positive(cfg, key, integer=True, required=False)
-    for key in ("predictor.hidden", "controller.model.hidden"):
-        _positive(cfg, key, integer=True, at_most=MAX_UNITS)
-    for key in ("robot.L", "robot.Ts", "controller.train_periods"):
-        _positive(cfg, key)
-    for key in ("predictor.init_scale", "controller.model.init_scale", "controller.adapt_lr"):
-        _positive(cfg, key, required=False)
-    for key in ("predictor.context_gain_max", "controller.v_max"):
-        _positive(cfg, key, optional=True)
+    _positive(cfg, "threads", "validation_sequences", "excitation.n_patterns", "excitation.n_sequences",
+              "controller.train_robots", integer=True)
+    _positive(cfg, "population", "controller.horizon", "identification.restarts", "identification.restart_epochs",
+              integer=True, required=False)
+    _positive(cfg, "predictor.hidden", "controller.model.hidden", integer=True, at_most=MAX_UNITS)
+    _positive(cfg, "robot.L", "robot.Ts", "controller.train_periods")
+    _positive(cfg, "predictor.init_scale", "controller.model.init_scale", "controller.adapt_lr", required=False)
+    _positive(cfg, "predictor.context_gain_max", "controller.v_max", optional=True)
     _positive(cfg, "checkpoint.every", integer=True, zero=True, required=False)
     _positive(cfg, "controller.smoothness_weight", zero=True, required=False)
-    for key in ("predictor.alpha_range", "predictor.beta_range"):
-        _need(cfg, key, lambda v: reals(v, 2) and 0.0 <= v[0] <= v[1] <= 1.0, "[lo, hi] with 0 <= lo <= hi <= 1")
+    _need(cfg, ("predictor.alpha_range", "predictor.beta_range"), lambda v: reals(v, 2) and 0.0 <= v[0] <= v[1] <= 1.0,
+          "[lo, hi] with 0 <= lo <= hi <= 1")
     _need(cfg, "controller.start_noise", lambda v: reals(v, 3) and min(v) >= 0,
           "three non-negative numbers (m, m, rad)", required=True)
 
@@ -413,11 +408,10 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     """What ``scripts/evaluate.py`` runs; returns tracking.mse."""
     out = Path(out_dir)
     _one_of(cfg, "dtype", DTYPES, required=True)
-    for key in ("robot.L", "robot.Ts"):
-        _positive(cfg, key)
+    _positive(cfg, "robot.L", "robot.Ts")
     _positive(cfg, "threads", integer=True)
-    for key in ("progress", "figures", "animate", "controller.adapt"):  # the neural one's other keys: make_tracker
-        _need(cfg, key, lambda v: isinstance(v, bool), "true or false", optional=True)
+    _need(cfg, ("progress", "figures", "animate", "controller.adapt"), lambda v: isinstance(v, bool),
+          "true or false", optional=True)  # the neural controller's other keys: make_tracker
     robot, trajectory, scenario = (_instantiate(cfg, key) for key in ("robot", "trajectory", "scenario"))
     if getattr(trajectory, "name", "") == "mixed":
         raise ConfigError("trajectory=mixed is for training; evaluate on a named trajectory")

@@ -1,9 +1,8 @@
 """Training-stage settings shared by the identification and controller trainers."""
 from __future__ import annotations
 
-import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import torch
@@ -44,7 +43,7 @@ class StageConfig:
 
     epochs: int = 100
     lr: float = 0.01
-    optimizer: Callable[..., Any] = field(default_factory=lambda: functools.partial(_torch_optim, "Adam"))
+    optimizer: Callable[..., Any] = torch.optim.Adam
     mode: str = "batched"
     gradient: str = "truncated"
     schedule: str = "constant"
@@ -70,10 +69,6 @@ class StageConfig:
                  "a positive finite number or null")):
             if not ok:
                 raise ValueError(f"{key} must be {what}, got {getattr(self, key)!r}")
-
-
-def _torch_optim(name: str, params, **kw):
-    return getattr(torch.optim, name)(params, **kw)
 
 
 def make_optimizer(params, cfg: StageConfig):
