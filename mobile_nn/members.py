@@ -118,10 +118,6 @@ def call(fn: Callable, members: Sequence[Members], *args, in_dims: Sequence[int 
     if isinstance(in_dims, int) or in_dims is None:
         in_dims = (in_dims,) * len(args)
     wrapper = Apply([m.module for m in members])
-    names = [f"m.{i}." for i in range(len(members))]
-
-    def pure(states, *a):
-        return functional_call(wrapper, states, (fn, *a), strict=False)
-
-    states = {n + k: v for n, m in zip(names, members) for k, v in {**m.params, **m.buffers}.items()}
+    states = {f"m.{i}.{k}": v for i, m in enumerate(members) for k, v in {**m.params, **m.buffers}.items()}
+    pure = lambda states, *a: functional_call(wrapper, states, (fn, *a), strict=False)  # noqa: E731
     return vmap(pure, in_dims=(0, *in_dims))(states, *args)

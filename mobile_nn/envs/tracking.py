@@ -68,11 +68,9 @@ def _plain(v):
 
 
 def parse_scenario(scenario) -> Scenario | None:
-    """None, a :class:`~mobile_nn.scenarios.Scenario`, or a mapping of its fields
-    (``periods, q0_offset, noise_std, v_max, disturbance, mismatch, dynamics, seed, name``;
-    nested mappings for the last three). Unknown keys and bad values raise ``ValueError``
-    naming the key (Scenario checks its values). A ``_target_`` key is accepted only if it
-    names the Scenario class."""
+    """None, a :class:`~mobile_nn.scenarios.Scenario`, or a mapping of its fields (nested ones
+    for disturbance, mismatch and dynamics). Unknown keys and bad values raise ``ValueError``
+    naming the key; a ``_target_`` key must name the Scenario class."""
     if scenario is None or isinstance(scenario, Scenario):
         return scenario
     if not isinstance(scenario, Mapping):
@@ -173,11 +171,8 @@ class _Renderer:
 
 class _Tracking:
     """What both envs share: the reference, the plants, observation and reward (torch, batched).
-
-    Each robot has its own :class:`~mobile_nn.scenarios.Actuation` (rebuilt on its reset
-    with a seed from its own generator), so a robot of the vector env is the same episode
-    as a single env reset with the same seed, and one robot can reset without the others.
-    """
+    Each robot's :class:`~mobile_nn.scenarios.Actuation` is rebuilt on its reset from its own
+    generator: a robot of the vector env resets alone, and is the single env's episode for its seed."""
 
     def __init__(self, trajectory, scenario, Ts, L, periods, v_max, start_noise, normalize_actions=False,
                  max_episode_steps=None, dtype=torch.float64):
@@ -230,8 +225,7 @@ class _Tracking:
         if self.stateless:
             u = u_cmd.clone()
             for kv in torch.unique(k).tolist():  # a step disturbance depends on k
-                rows = k == kv
-                u[rows] = self.shared.apply(int(kv), u_cmd[rows])
+                u[k == kv] = self.shared.apply(int(kv), u_cmd[k == kv])
             q_next = self.true_plant.step(q, u)
             return u, q_next, self.shared.measure(q_next)
         u = torch.cat([a.apply(int(k[i]), u_cmd[i:i + 1]) for i, a in enumerate(acts)])
@@ -241,8 +235,7 @@ class _Tracking:
 
     def observation(self, q_meas: torch.Tensor, k: torch.Tensor) -> np.ndarray:
         ref = self.ref
-        e = robot_frame_error(ref.q_ext[k + 1], q_meas)
-        obs = torch.cat((e, ref.v[k, None], ref.omega[k, None]), dim=-1)
+        obs = torch.cat((robot_frame_error(ref.q_ext[k + 1], q_meas), ref.v[k, None], ref.omega[k, None]), dim=-1)
         return obs.detach().numpy().astype(np.float32)
 
     def action(self, a, n: int) -> torch.Tensor:
