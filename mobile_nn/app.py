@@ -70,10 +70,7 @@ def check_group_overrides(argv: list[str], conf_dir: Path = CONF_DIR) -> None:
     groups = group_options(conf_dir)
     if any(a.lstrip("+~").startswith("hydra/") for a in argv):
         groups.update(hydra_group_options(conf_dir))
-    for arg in argv:
-        if arg.startswith("-") or "=" not in arg:
-            continue
-        key, _, val = arg.partition("=")
+    for key, _, val in (a.partition("=") for a in argv if "=" in a and not a.startswith("-")):
         key = key.lstrip("+~")
         if key.startswith("hydra/") and key not in groups:
             raise ConfigError(f"{key} is not a config group of Hydra's; its groups: "

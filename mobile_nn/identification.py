@@ -178,7 +178,6 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
                 pred, (q_in, *state) = call(lambda p, u, q: _record(p, u, q, parallel), [members], data.u, data.q)
                 mse = members.mean(pose_sq_error(q_t, pred))
             res.record(mse, ep, members, cfg.keep_best, stage)
-            state = tuple(state)
             if cfg.gradient == "full":
                 _full_gradient_updates(members, data, cfg, opt, parallel, params, stage, ep)
             elif is_residual_optimizer(opt):
@@ -210,8 +209,7 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
     final = members.per_member(predictor_mse(members, data, parallel))
     if cfg.keep_best and res.restore_best(members, final):
         final = members.per_member(predictor_mse(members, data, parallel))
-    res.best_state = None
-    res.final_mse = final
+    res.best_state, res.final_mse = None, final
     return res
 
 

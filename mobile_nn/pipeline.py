@@ -253,14 +253,11 @@ def predictor_metrics(preds: Members, data: ExcitationData, val: ExcitationData)
             "predictor.validation_parallel_mse": predictor_mse(preds, val, parallel=True),
             "predictor.validation_h10_mse": h_step_mse(preds, val, 10)}
     cols = {k: preds.per_member(v) for k, v in cols.items()}
-    rows = []
-    for i in range(preds.n):
-        m = {k: v[i] for k, v in cols.items()}
-        m.update({"predictor.n_patterns": data.u[..., 0].numel() // preds.n, "predictor.excitation_trials": data.trials})
-        p = preds.member(i)
+    rows = [{**{k: v[i] for k, v in cols.items()}, "predictor.n_patterns": data.u[..., 0].numel() // preds.n,
+             "predictor.excitation_trials": data.trials} for i in range(preds.n)]
+    for row, p in zip(rows, map(preds.member, range(preds.n))):
         if hasattr(p, "context_gain"):
-            m["predictor.context_gain_max"] = float(p.context_gain().max())
-        rows.append(m)
+            row["predictor.context_gain_max"] = float(p.context_gain().max())
     return rows
 
 
