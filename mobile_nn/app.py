@@ -93,8 +93,7 @@ def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> No
 
 
 def compose_config(config_name: str, overrides: list[str], conf_dir: Path = CONF_DIR, what: str = "") -> DictConfig:
-    """The config Hydra composes from ``overrides``; any error as one ConfigError line
-    (prefixed with ``what``)."""
+    """The config Hydra composes from ``overrides``; any error as one ConfigError line after ``what``."""
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):

@@ -45,17 +45,14 @@ class RunConfig:
     """One training run (``population`` > 1: seeds ``seed``, ``seed + 1``, ... as one batch).
 
     Args:
-        seed: the first member's seed.
-        population: members.
-        dtype: ``float64`` or ``float32``.
-        threads: torch intra-op threads.
-        progress: tqdm bars.
-        figures: write figures/ (and add them to TensorBoard).
+        seed, population: the first member's seed; the number of members.
+        dtype, threads: ``float64`` or ``float32``; torch intra-op threads.
+        progress, figures: tqdm bars; write figures/ (and add them to TensorBoard).
         validation_sequences: held-out excitation sequences.
         checkpoint_every: epochs between stage checkpoints (0: end of stage only).
         kill_after: fault injection for tests, ``"<stage>:<epoch>"``.
-        restarts: initial predictors tried per member (1: the run's own draw only).
-        restart_epochs: series-parallel epochs the candidates get before the best is kept.
+        restarts, restart_epochs: initial predictors tried per member (1: the run's own draw
+            only); the series-parallel epochs they get before the best is kept.
         series_parallel, parallel: the identification stages.
         controller: the controller's training.
         hparams: the flat hyperparameters recorded in TensorBoard.

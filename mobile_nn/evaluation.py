@@ -47,7 +47,6 @@ def run_episode(tracker: TrackingController, plant: Unicycle, ref: Reference, q0
     """Drive the true plant (the nominal one changed by the scenario) from ``q0`` along
     ``ref`` with ``tracker``; the controller only ever sees measured poses."""
     act = scenario.actuation(plant, q0.shape[:-1], q0.dtype)
-    true = act.plant
     tracker.reset(act.measure(q0), ref)
 
     def policy(k, q_meas):
@@ -56,12 +55,12 @@ def run_episode(tracker: TrackingController, plant: Unicycle, ref: Reference, q0
             raise FloatingPointError(f"controller {tracker.name!r} returned a non-finite command at step {k}")
         return u_cmd
 
-    loop = closed_loop(policy, true, q0, ref.n_steps, apply=act.apply, measure=act.measure,
+    loop = closed_loop(policy, act.plant, q0, ref.n_steps, apply=act.apply, measure=act.measure,
                        observe=lambda k, q, u, q_next: tracker.observe(k, q, u, q_next, ref),
                        progress=f"evaluate/{tracker.name}" if progress else None)
     st = lambda x: x.detach().numpy()  # noqa: E731
     return Episode(t=ref.t.numpy(), q=st(loop.q), q_ref=ref.q.numpy(), q_measured=st(loop.q_measured),
-                   u=st(loop.u), u_cmd=st(loop.u_cmd), Ts=true.Ts, L=true.L, period_steps=ref.period_steps,
+                   u=st(loop.u), u_cmd=st(loop.u_cmd), Ts=act.plant.Ts, L=act.plant.L, period_steps=ref.period_steps,
                    compute_time_s=tracker.compute_time_s, failures=int(tracker.failures),
                    controller=tracker.name)
 

@@ -53,8 +53,7 @@ class Members:
                            for k, v in params.items()}
             self.buffers = buffers
         else:
-            self.params = dict(self.module.named_parameters())
-            self.buffers = dict(self.module.named_buffers())
+            self.params, self.buffers = dict(self.module.named_parameters()), dict(self.module.named_buffers())
 
     def parameters(self) -> list[torch.Tensor]:
         """The tensors an optimiser updates (stacked (P, ...) in a population)."""

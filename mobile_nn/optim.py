@@ -23,17 +23,16 @@ class StageConfig:
     Args:
         epochs: passes over the data (identification) or the reference (controller).
         lr: learning rate (the paper's eta).
-        optimizer: a factory ``optimizer(params, lr=...)``: a ``torch.optim`` class (or
-            a partial of one, built from a config's ``_target_`` + ``_partial_``), or
-            :class:`~mobile_nn.lm.LevenbergMarquardt`, which needs the stage's residuals
-            and runs ``updates_per_epoch`` iterations per epoch on the whole data.
-        mode: ``batched``: updates from the loss of every pattern at once;
-            ``per_pattern``: one update per pattern / per control step, the paper's online rule.
+        optimizer: a factory ``optimizer(params, lr=...)``: a ``torch.optim`` class (or a
+            partial of one, from a config's ``_target_`` + ``_partial_``), or
+            :class:`~mobile_nn.lm.LevenbergMarquardt` (``updates_per_epoch`` iterations per
+            epoch on the stage's residuals over the whole data).
+        mode: ``batched`` (updates from every pattern's loss at once) or ``per_pattern`` (one
+            update per pattern / control step, the paper's online rule).
         gradient: identification with ``batched``: ``truncated``: the recurrent state (and
             the fed-back pose) recorded in a no-gradient pass is an input, as in eq. 15-26;
             ``full``: backpropagation through each sequence's whole recurrence.
-        schedule: ``constant`` or ``cosine`` decay of lr to ``lr * lr_final``.
-        lr_final: final learning-rate factor of the cosine schedule.
+        schedule, lr_final: ``constant``, or ``cosine`` decay of lr to ``lr * lr_final``.
         keep_best: restore the weights of the epoch with the lowest monitored MSE.
         updates_per_epoch: with ``batched``, split the patterns into this many
             consecutive chunks, one update each.

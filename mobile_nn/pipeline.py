@@ -132,9 +132,8 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
     def log(tag: str, values: list[float], step: int) -> None:
         logger.scalar(tag, values[0], step)  # member 0's curve under the single run's tag
         if stacked and all(map(math.isfinite, values)):
-            name = tag.split("/", 1)[1]
             for stat, f in (("mean", np.mean), ("min", np.min), ("max", np.max)):
-                logger.scalar(f"population/{name}_{stat}", float(f(values)), step)
+                logger.scalar(f"population/{tag.split('/', 1)[1]}_{stat}", float(f(values)), step)
 
     def stage(name: str, members: Members, train) -> StageResult:
         """Run (or, on resume, reload or continue) one training stage."""
@@ -342,8 +341,7 @@ def figures(out, logger, robot, data, val, predictor, sp_history, par_history, c
     """The paper's figures 5-11 for one member (PNGs and TensorBoard), with Fig. 8's free
     run on a held-out sequence beside it."""
     Ts, L = robot.Ts, robot.L
-    u0, q0 = data.u[0], data.q[0]
-    uv, qv = val.u[0], val.q[0]
+    u0, q0, uv, qv = data.u[0], data.q[0], val.u[0], val.q[0]
     with torch.no_grad():
         sp_pred, _ = predictor.record_states(u0, q0)
         par_pred, _ = predictor.record_states(u0, None, q0=q0[0], parallel=True)

@@ -39,9 +39,7 @@ def _number(v: Any) -> float | None:
 def objective_value(metrics: dict, key: str = DEFAULT_OBJECTIVE) -> float:
     """The objective a job returns: ``metrics[key]`` if the run's status is ``ok`` and the
     value is a finite number, otherwise ``inf``."""
-    if metrics.get("status") != "ok":
-        return math.inf
-    v = _number(metrics.get(key))
+    v = _number(metrics.get(key)) if metrics.get("status") == "ok" else None
     return math.inf if v is None else v
 
 
@@ -71,8 +69,7 @@ def record_failure(out_dir: str | Path, status: str, message: str, since: tuple 
             rec = {}
     if rec.get("status", "ok") == "ok":
         rec["status"] = status
-    rec["error"] = message
-    rec["objective"] = math.inf
+    rec.update(error=message, objective=math.inf)
     if traceback:
         rec["traceback"] = traceback
     write_json(path, rec)

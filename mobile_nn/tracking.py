@@ -10,7 +10,7 @@ import time
 
 import torch
 
-from .control import NeuralPolicy, model_loss
+from .control import FRAMES, NeuralPolicy, model_loss
 from .checks import number
 from .robot import wrap_angle
 from .trajectories import Reference
@@ -69,9 +69,8 @@ class NeuralTracker(TrackingController):
     def __init__(self, controller, predictor=None, adapt: bool = False, adapt_lr: float = 0.01,
                  adapt_optimizer: str = "sgd", frame: str = "exact", name: str | None = None,
                  adapt_error: str = "measured"):
-        choices = {"adapt_optimizer": (adapt_optimizer, ("sgd", "adam")), "frame": (frame, ("exact", "literal")),
-                   "adapt_error": (adapt_error, ("measured", "model"))}
-        for key, (v, known) in choices.items():
+        for key, v, known in (("adapt_optimizer", adapt_optimizer, ("sgd", "adam")), ("frame", frame, FRAMES),
+                              ("adapt_error", adapt_error, ("measured", "model"))):
             if v not in known:
                 raise ValueError(f"controller.{key} must be one of {known}, got {v!r}")
         if adapt and predictor is None:

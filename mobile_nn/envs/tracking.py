@@ -5,10 +5,8 @@ in the order of :func:`mobile_nn.evaluation.run_episode`. At sample k:
 
   measured pose   q_meas(k) = Actuation.measure(q(k))        (scenario.noise_std)
   observation     obs = [ex, ey, etheta, v_r, omega_r]       from q_meas(k)  (float32)
-  command         u_cmd = action clipped to the action space [-v_max, v_max]^2
-                  (with normalize_actions: [-1, 1]^2, then times v_max)
-  applied speeds  u = Actuation.apply(k, u_cmd)              (saturation scenario.v_max,
-                  disturbance, wheel-scale mismatch, optional velocity-loop dynamics)
+  command         u_cmd = action clipped to [-v_max, v_max]^2 (normalize_actions: [-1, 1]^2, x v_max)
+  applied speeds  u = Actuation.apply(k, u_cmd)   (scenario.v_max, disturbance, wheel scales, dynamics)
   true plant      q(k+1) = forward-Euler step of eq. 4 with L * (1 + scenario.mismatch.L)
   reward          r = -(dx^2 + dy^2 + wrap(dtheta)^2),  (dx, dy, dtheta) = q_r(k+1) - q(k+1)
 
@@ -83,18 +81,6 @@ def parse_scenario(scenario) -> Scenario | None:
     if unknown:
         raise ValueError(f"unknown scenario keys {unknown}; supported: {', '.join(SCENARIO_KEYS)}")
     return Scenario(**d)
-
-
-def _start_noise(v) -> np.ndarray:
-    if v is None:
-        return np.zeros(3)
-    try:
-        vals = [float(a) for a in v]
-    except (TypeError, ValueError):
-        vals = []
-    if len(vals) != 3 or not all(math.isfinite(a) and a >= 0 for a in vals):
-        raise ValueError(f"start_noise must be three non-negative numbers [sx, sy, stheta], got {v!r}")
-    return np.asarray(vals, dtype=np.float64)
 
 
 def _window_pyplot():
@@ -189,7 +175,13 @@ class _Tracking:
         self.robot = Unicycle(L=float(L), Ts=float(Ts))  # nominal: what a controller is told
         self.true_plant = self.scenario.true_plant(self.robot)
         self.v_max = number("v_max", v_max, 0, strict=True)
-        self.start_noise = _start_noise(start_noise)
+        try:
+            noise = [float(a) for a in ((0.0, 0.0, 0.0) if start_noise is None else start_noise)]
+        except (TypeError, ValueError):
+            noise = []
+        if len(noise) != 3 or not all(math.isfinite(a) and a >= 0 for a in noise):
+            raise ValueError(f"start_noise must be three non-negative numbers [sx, sy, stheta], got {start_noise!r}")
+        self.start_noise = np.asarray(noise, dtype=np.float64)
         self.n_steps = max(1, int(round(float(self.scenario.periods) * self.trajectory.period / self.robot.Ts)))
         if max_episode_steps is not None and max_episode_steps != -1:  # -1: no limit, as gymnasium.make
             if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
