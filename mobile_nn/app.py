@@ -465,9 +465,7 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
     if any(n.startswith("neural") for n in names):
         for extra in dict.fromkeys(variant[c.name] for c in cases):
             tag = "".join(f"_{o}" for o in extra).replace("/", "-")
-            for seed in seeds:
-                if (seed, extra) in runs:
-                    continue
+            for seed in (s for s in seeds if (s, extra) not in runs):
                 overrides = [*cfg.train_overrides, *extra, f"seed={seed}", "figures=false",
                              f"progress={str(bool(cfg.progress)).lower()}"]
                 tcfg = compose_config("config", overrides, what="train_overrides: ")
