@@ -263,12 +263,12 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
         return ro.q, ro.u_prev, ro.states, mse
 
-    def window(c, p, q_m, up, st, r_ext):
-        """The H-step rollout of the frozen model from visited poses, the controller
-        closing the loop on the model's predictions: per step, the reference, the
-        prediction and the change of command."""
+    def window(c, p, q_m, up, st, r_ext, n=horizon):
+        """The n-step (default H) rollout of the frozen model from visited poses, the
+        controller closing the loop on the model's predictions: per step, the reference,
+        the prediction and the change of command."""
         steps = []
-        for j in range(horizon):
+        for j in range(n):
             u = c(c.features(q_m, r_ext[..., j + 1, :], r_ext[..., j + 2, :], up))
             q_m, st = _predict(p, plant, u, q_m, st)
             steps.append((r_ext[..., j + 1, :], q_m, u - up))
@@ -281,6 +281,11 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         loss = sum(model_loss(r, qm, frame).mean() + 0.5 * smoothness_weight * (du ** 2).sum(-1).mean()
                    for r, qm, du in steps)
         return loss, pose_sq_error(steps[0][0], steps[0][1].detach()).mean()
+
+    def one_step_error(c, p, q_m, up, st, r_ext):
+        """:func:`chunk_loss`'s one-step model error alone (no H-step rollout)."""
+        (r, qm, _), = window(c, p, q_m, up, st, r_ext, n=1)
+        return pose_sq_error(r, qm).mean()
 
     def residual(c, p, q_m, up, r_ext, *st):
         """The same loss as residuals of one visited pose (or a batch of them), for a
@@ -325,17 +330,17 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                 # r_ext[..., j, :] = q_r(k + j) for the chunk's steps k, j = 0..H+1
                 r_ext = torch.stack([q_ref[..., idx + j, :] for j in range(horizon + 2)], -2)
                 st = tuple(s[..., idx, :] for s in states)
-                first = []  # the one-step model error at the chunk's weights before the step
                 q_i, up_i = q[..., idx, :], u_prev[..., idx, :]
                 if least_squares:
-                    with torch.no_grad():
-                        first.append(run(chunk_loss, q_i, up_i, st, r_ext)[1])
+                    with torch.no_grad():  # the one-step model error at the weights before the step
+                        model_sq = model_sq + run(one_step_error, q_i, up_i, st, r_ext) * len(idx)
+                    # one reference window per sample: the shared reference broadcast over the robots
                     r_all = r_ext.reshape(r_ext.shape[:lead] + (1,) * (q_i.dim() - r_ext.dim() + 1)
                                           + r_ext.shape[lead:]).expand(q_i.shape[:-1] + r_ext.shape[-2:])
                     opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(r_all, 2),
                              *(samples(x, 1) for x in st), frozen=through)
-                    model_sq = model_sq + first[0] * len(idx)
                     continue
+                first = []  # the one-step model error at the chunk's weights before the step
 
                 def closure():
                     opt.zero_grad(set_to_none=True)
