@@ -169,35 +169,8 @@ def test_build_parts_names_the_key(override, key):
 
 
 # ---------------------------------------------------------------- the command line
-BAD = [
-    ("predictor=nope", "predictor"),
-    ("robot.Ts=0", "robot.Ts"),
-    ("robot.Ts=-0.1", "robot.Ts"),
-    ("robot.L=0", "robot.L"),
-    ("identification.series_parallel.epochs=-1", "identification.series_parallel.epochs"),
-    ("controller.epochs=-5", "controller.epochs"),
-    ("controller.lr=0", "controller.lr"),
-    ("identification.parallel.lr=-1", "identification.parallel.lr"),
-    ("predictor.hidden=0", "predictor.hidden"),
-    ("controller.model.hidden=0", "controller.model.hidden"),
-    ("trajectory=nope", "trajectory"),
-    ("seed=-1", "seed"),
-    ("dtype=float16", "dtype"),
-]
-
-
-@pytest.mark.parametrize("override, key", BAD, ids=[o for o, _ in BAD])
-def test_bad_input_fails_with_one_line(tmp_path, override, key):
-    run_dir = tmp_path / "run"
-    proc = run_train(run_dir, "experiment=smoke", override, timeout=120)
-    assert proc.returncode != 0
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert key in lines[0], lines[0]
-    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
-    if run_dir.exists():
-        names = {p.name for p in run_dir.iterdir()}
-        assert "metrics.json" not in names and "predictor.pt" not in names, names
+# Bad values on the command line: tests/test_bad_inputs.py (every row in process, a subset
+# through the scripts themselves).
 
 
 def test_explicit_defaults_run(tmp_path):

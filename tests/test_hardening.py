@@ -656,32 +656,4 @@ def test_runs_started_together_get_their_own_dirs(pair):
     assert len(pids) == 2, pids
 
 
-def _has_joblib() -> bool:
-    import importlib.util
-
-    try:
-        return importlib.util.find_spec("hydra_plugins.hydra_joblib_launcher") is not None
-    except ModuleNotFoundError:
-        return False
-
-
-@pytest.mark.skipif(not _has_joblib(), reason="hydra-joblib-launcher not installed (pip install '.[joblib]')")
-def test_parallel_sweep_jobs_get_their_own_dirs(tmp_path):
-    sweep_dir = tmp_path / "sweep"
-    tiny = ["identification.series_parallel.epochs=1", "identification.parallel.epochs=1", "controller.epochs=1"]
-    proc = _run(_cmd(TRAIN, "-m", *SMOKE, *tiny, "seed=0,1,2,3,4,5,6,7", "hydra/launcher=joblib",
-                     "hydra.launcher.n_jobs=4", f"hydra.sweep.dir={sweep_dir}"), timeout=400)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "Joblib.Parallel(n_jobs=4" in proc.stdout + proc.stderr  # really launched in parallel
-    jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
-    assert len(jobs) == 8, [j.name for j in jobs]
-    seeds = []
-    for j in jobs:
-        m = _metrics(j)
-        overrides = (j / ".hydra" / "overrides.yaml").read_text()
-        assert m["status"] == "ok"
-        assert f"seed={m['seed']}" in overrides, (j.name, m["seed"], overrides)
-        assert f"seed: {m['seed']}" in (j / "config.yaml").read_text()
-        seeds.append(m["seed"])
-    assert sorted(seeds) == list(range(8))
-    assert len({_metrics(j)["tracking.mse"] for j in jobs}) == 8  # eight different runs, none overwritten
+# Parallel sweep jobs getting their own dirs: tests/test_sweeps.py::test_joblib_launcher.

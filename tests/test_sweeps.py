@@ -166,16 +166,23 @@ def test_failed_job_is_recorded_and_the_sweep_completes(tmp_path):
 
 @needs_joblib
 def test_joblib_launcher(tmp_path):
+    """Jobs running at the same time each get their own dir, config and metrics."""
     sd = tmp_path / "joblib"
-    proc = sweep(sd, *SMOKE, "seed=0,1", "hydra/launcher=joblib", "hydra/callbacks=summary")
+    tiny = ["identification.series_parallel.epochs=1", "identification.parallel.epochs=1", "controller.epochs=1"]
+    proc = sweep(sd, *SMOKE, *tiny, "seed=0,1,2,3", "hydra/launcher=joblib", "hydra/callbacks=summary")
     assert "Joblib.Parallel(n_jobs=2" in proc.stdout + proc.stderr  # the project preset's default
     assert "Warning" not in proc.stderr, proc.stderr  # not Hydra's about the preset's name (nor any other)
     jobs = job_dirs(sd)
-    assert len(jobs) == 2 and all(metrics(j)["status"] == "ok" for j in jobs)
-    assert metrics(jobs[0])["tracking.mse"] != metrics(jobs[1])["tracking.mse"]  # really two seeds
+    assert len(jobs) == 4 and all(metrics(j)["status"] == "ok" for j in jobs)
+    for j in jobs:
+        seed = metrics(j)["seed"]
+        assert f"seed={seed}" in overrides(j), (j.name, seed)
+        assert OmegaConf.load(j / "config.yaml").seed == seed
+    assert sorted(metrics(j)["seed"] for j in jobs) == [0, 1, 2, 3]
+    assert len({metrics(j)["tracking.mse"] for j in jobs}) == 4  # four different runs, none overwritten
     hydra_cfg = OmegaConf.load(jobs[0] / ".hydra" / "hydra.yaml").hydra
     assert hydra_cfg.launcher._target_.endswith("JoblibLauncher") and hydra_cfg.launcher.n_jobs == 2
-    check_summary(sd, 2)
+    check_summary(sd, 4)
 
 
 @needs_submitit
