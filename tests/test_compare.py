@@ -8,8 +8,11 @@ import sys
 import pytest
 import torch
 
+from hydra import compose, initialize_config_dir
+
 from _util import REPO, run_train, train_env
-from mobile_nn.app import load_run_models
+from mobile_nn.app import compare_main, load_run_models, precheck
+from mobile_nn.errors import ConfigError
 from mobile_nn.control import rollout, train_controller
 from mobile_nn.members import Members
 from mobile_nn.models import MLPController
@@ -58,7 +61,7 @@ def test_compare_writes_rows_for_every_pair(smoke_run, tmp_path):
     assert lines[-1] == f"output dir: {out}" and len(lines) <= 12
 
 
-@pytest.mark.parametrize("args, key", [
+BAD_COMPARE = [
     (["controllers=[neural,pid]"], "pid"),
     (["scenarios=[mars]"], "mars"),
     (["seeds=[]"], "seeds"),
@@ -66,12 +69,29 @@ def test_compare_writes_rows_for_every_pair(smoke_run, tmp_path):
      "scenario_defs.lemniscate_saturation.train_overrides"),
     (["scenarios=[lemniscate_offset_position]", "scenario_defs.lemniscate_offset_position.knobs.q0_offset=[0.2,nan,0]"],
      "q0_offset"),
-])
-def test_compare_bad_names_one_line(tmp_path, args, key):
-    proc = run_compare(tmp_path / "c", *args)
-    assert proc.returncode != 0
+]
+
+
+@pytest.mark.parametrize("args, key", BAD_COMPARE, ids=[a[-1] for a, _ in BAD_COMPARE])
+def test_compare_bad_names_one_line_in_process(tmp_path, args, key):
+    """The script's own path (precheck, compose, compare_main) fails before any work."""
+    out = tmp_path / "c"
+    with pytest.raises(ConfigError) as ei:
+        precheck("compare", args)
+        with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+            cfg = compose("compare", overrides=args)
+        compare_main(cfg, out)
+    msg = str(ei.value).strip()
+    assert "\n" not in msg and key in msg, msg
+    assert not out.exists() or not any(out.rglob("*.json")), "compare wrote results before failing"
+
+
+def test_compare_bad_name_on_the_command_line(tmp_path):
+    proc = run_compare(tmp_path / "c", "controllers=[neural,pid]")
+    assert proc.returncode == 2, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and key in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "pid" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
 
 
 @pytest.mark.parametrize("predictor", ["elman_plain", "gru", "narx"])

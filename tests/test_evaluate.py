@@ -186,19 +186,8 @@ def test_bad_evaluation_input_is_a_config_error(smoke_run, tmp_path, override, k
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
-@pytest.mark.parametrize("args, key", [
-    (["trajectory=nope"], "trajectory"),
-    (["scenario.knob=1"], "scenario.knob"),
-    (["scenario.noise_std=[-1,0,0]"], "scenario.noise_std"),
-    (["run=/definitely/not/here"], "run="),
-])
-def test_evaluate_cli_one_line_errors(smoke_run, tmp_path, args, key):
-    run = [] if any(a.startswith("run=") for a in args) else [f"run={smoke_run}"]
-    proc = run_eval(tmp_path / "out", *run, *args)
-    assert proc.returncode != 0
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and key in lines[0] and "Traceback" not in proc.stderr, proc.stderr
-    assert not (tmp_path / "out" / "metrics.json").exists()
+# Bad evaluation input on the command line: tests/test_bad_inputs.py (in process, and a
+# subset through scripts/evaluate.py).
 
 
 def test_missing_or_incompatible_checkpoint(smoke_run, tmp_path):
