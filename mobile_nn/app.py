@@ -192,7 +192,7 @@ def validate(cfg: DictConfig) -> None:
     _positive(cfg, "threads", "validation_sequences", "excitation.n_patterns", "excitation.n_sequences",
               "controller.train_robots", integer=True)
     _positive(cfg, "population", "controller.horizon", "identification.restarts", "identification.restart_epochs",
-              integer=True, required=False)
+              "controller.restarts", "controller.restart_epochs", integer=True, required=False)
     _positive(cfg, "predictor.hidden", "controller.model.hidden", integer=True, at_most=MAX_UNITS)
     _positive(cfg, "robot.L", "robot.Ts", "controller.train_periods")
     _positive(cfg, "predictor.init_scale", "controller.model.init_scale", "controller.adapt_lr", required=False)

@@ -28,6 +28,8 @@ class ControllerTraining:
         train_periods: reference periods per training rollout.
         train_robots: robots per training rollout; the first starts at q(0).
         start_noise: std of the other robots' start-pose offsets (m, m, rad).
+        restarts, restart_epochs: initial controllers tried per member (1: the run's own
+            draw only); the epochs they train for before the best is kept.
     """
 
     stage: StageConfig = field(default_factory=StageConfig)
@@ -38,6 +40,8 @@ class ControllerTraining:
     train_periods: float = 1.0
     train_robots: int = 1
     start_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    restarts: int = 1
+    restart_epochs: int = 4
 
 
 @dataclass(frozen=True)

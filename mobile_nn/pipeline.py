@@ -62,7 +62,7 @@ class Member:
     data: ExcitationData
     validation: ExcitationData
     predictors: list[Predictor]  # the identification's start candidates; the first is the run's
-    controller: Controller
+    controllers: list[Controller]  # the controller's start candidates; the first is the run's
     ref_train: Reference
     q0_train: torch.Tensor
     ref: Reference
@@ -87,7 +87,7 @@ def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
     scaling = Scaling.from_design(exc.u_range, exc.box, robot.Ts, robot.L, q_data=data.q)
     predictors = [parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
                   for _ in range(cfg.restarts)]
-    controller = parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
+    controllers = [parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)]
     traj, cc = parts.trajectory, cfg.controller
     if hasattr(traj, "batch"):
         # a random draw of references, one per training robot; evaluate on the first
@@ -100,7 +100,10 @@ def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
         if cc.train_robots > 1:  # the other robots start off q(0) by Gaussian noise (std per component)
             offsets = torch.randn((cc.train_robots - 1, 3), generator=g_ctrl, dtype=dtype)
             q0_train = torch.cat((q0[None], q0 + offsets * torch.as_tensor(list(cc.start_noise), dtype=dtype)))
-    return Member(seed, data, val, predictors, controller, ref_train, q0_train, ref, q0)
+    # drawn after the start poses, so that restarts=1 is the run as it was without them
+    controllers += [parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
+                    for _ in range(cc.restarts - 1)]
+    return Member(seed, data, val, predictors, controllers, ref_train, q0_train, ref, q0)
 
 
 def _stack(xs: list[torch.Tensor], stacked: bool) -> torch.Tensor:
@@ -162,7 +165,6 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
             timing["restarts"] = time.perf_counter() - t
         else:
             preds = Members([m.predictors[0] for m in ms], stacked)
-        ctrls = Members([m.controller for m in ms], stacked)
 
         # ---------------------------------------------------------------- identification
         sp = stage("series_parallel", preds, lambda ck: train_predictor(
@@ -180,6 +182,12 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
             per_seed[i].update(jacobian_metrics(preds.member(i), parts.robot, m.ref))
         before = preds.state_dict()
         cc = cfg.controller
+        if cc.restarts > 1 and cc.stage.epochs > 0:  # no controller training: no candidates either
+            t = time.perf_counter()
+            ctrls = Members(best_controllers(ms, preds, parts.robot, cfg, per_seed), stacked)
+            timing["controller_restarts"] = time.perf_counter() - t
+        else:
+            ctrls = Members([m.controllers[0] for m in ms], stacked)
         ctrl = stage("controller", ctrls, lambda ck: train_controller(
             ctrls, preds, parts.robot, _stack([m.ref_train.q_ext for m in ms], stacked),
             _stack([m.q0_train for m in ms], stacked), ms[0].ref_train.n_steps, cc.stage, frame=cc.frame,
@@ -242,6 +250,32 @@ def best_starts(ms: list[Member], cfg: RunConfig) -> list[Predictor]:
     train_predictor(cands, data, stage, parallel=False, stage="restarts", progress=cfg.progress)
     mse = predictor_mse(cands, data, parallel=False).reshape(len(ms), k)
     return [cands.member(i * k + int(j)) for i, j in enumerate(mse.argmin(-1))]
+
+
+def best_controllers(ms: list[Member], preds: Members, robot: Unicycle, cfg: RunConfig,
+                     per_seed: list[dict]) -> list[Controller]:
+    """Multi-start controller training: every member's ``controller.restarts`` initial
+    controllers train together, each through its member's frozen predictor, for
+    ``controller.restart_epochs`` epochs, and each member keeps the one of lowest
+    closed-loop tracking MSE (some draws start far off, and from there the
+    least-squares steps settle slowly or in a chattering local minimum; a few epochs tell
+    them apart). Adds ``controller.restart_choice`` and ``controller.restart_mse`` to
+    ``per_seed``."""
+    cc, k = cfg.controller, cfg.controller.restarts
+    cands = Members([c for m in ms for c in m.controllers], stacked=True)
+    through = Members([p for p in map(preds.member, range(preds.n)) for _ in range(k)], stacked=True)
+    rep = lambda xs: torch.stack([x for x in xs for _ in range(k)])  # noqa: E731
+    stage = dataclasses.replace(cc.stage, epochs=cc.restart_epochs, keep_best=True, stop_at_mse=None)
+    res = train_controller(cands, through, robot, rep([m.ref_train.q_ext for m in ms]), rep([m.q0_train for m in ms]),
+                           ms[0].ref_train.n_steps, stage, frame=cc.frame, jacobian=cc.jacobian,
+                           progress=cfg.progress, stage="restarts", horizon=cc.horizon,
+                           smoothness_weight=cc.smoothness_weight)
+    mse = torch.tensor(res.best_mse).reshape(len(ms), k)
+    mse = torch.where(mse.isfinite(), mse, torch.inf)
+    pick = mse.argmin(-1)
+    for row, j, v in zip(per_seed, pick.tolist(), mse.min(-1).values.tolist()):
+        row.update({"controller.restart_choice": j, "controller.restart_mse": v})
+    return [cands.member(i * k + j) for i, j in enumerate(pick.tolist())]
 
 
 def predictor_metrics(preds: Members, data: ExcitationData, val: ExcitationData) -> list[dict]:

@@ -21,7 +21,7 @@ __all__ = ["excitation_figure", "predictor_figure", "mse_figure", "tracking_figu
 def save_figure(fig, path: Path) -> bytes:
     """Write ``fig`` as a PNG (atomically) and return the PNG's bytes."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=110)  # laid out by tight_layout already
     atomic_write_bytes(path, buf.getvalue())
     return buf.getvalue()
 

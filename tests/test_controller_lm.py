@@ -1,10 +1,14 @@
 """The controller's least-squares training: Levenberg-Marquardt on the H-step residuals,
 the smoothness term and the actuator bound (trained through)."""
+import dataclasses
 import functools
 
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 
+from _util import REPO
+from mobile_nn.app import build_parts, run_config, validate
 from mobile_nn.control import rollout, train_controller
 from mobile_nn.lm import LevenbergMarquardt
 from mobile_nn.members import Members
@@ -12,6 +16,7 @@ from mobile_nn.metrics import tracking_metrics
 from mobile_nn.checkpoint import checkpoint_payload
 from mobile_nn.models import MLPController, from_checkpoint
 from mobile_nn.optim import StageConfig
+from mobile_nn.pipeline import best_controllers, build_member
 from mobile_nn.trajectories import Lemniscate
 
 F64 = torch.float64
@@ -106,3 +111,49 @@ def test_a_population_takes_the_same_least_squares_steps_as_single_runs(robot, s
         a = torch.cat([v.detach().flatten() for v in pop.member(i).parameters()])
         b = torch.cat([v.detach().flatten() for v in c.parameters()])
         assert float((a - b).norm() / b.norm()) <= 1e-9, i
+
+
+# ---------------------------------------------------------------- multi-start (controller.restarts)
+def _restart_setup(*overrides):
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=["experiment=smoke", "progress=false", *overrides])
+    validate(cfg)
+    return build_parts(cfg), run_config(cfg)
+
+
+def test_restarts_keep_the_candidate_that_tracks_best():
+    parts, rc = _restart_setup("controller.restarts=3", "controller.restart_epochs=2")
+    m = build_member(parts, rc, 0)
+    assert len(m.controllers) == 3
+    with torch.no_grad():  # spoil the run's own draw: wheel speeds far beyond any reference
+        m.controllers[0].Wb.fill_(-40.0)
+    starts = [c.state_dict() for c in m.controllers]
+    rows = [{}]
+    chosen, = best_controllers([m], Members([m.predictors[0]]), parts.robot, rc, rows)
+    # each candidate trained alone, as the restarts train it
+    alone = []
+    for sd in starts:
+        c = MLPController(chosen.scaling, dtype=F64)
+        c.load_state_dict(sd)
+        stage = dataclasses.replace(rc.controller.stage, epochs=2, keep_best=True, stop_at_mse=None)
+        res = train_controller(Members([c]), Members([m.predictors[0]]), parts.robot, m.ref_train.q_ext,
+                               m.q0_train, m.ref_train.n_steps, stage, horizon=rc.controller.horizon,
+                               smoothness_weight=rc.controller.smoothness_weight, progress=False)
+        alone.append((res.best_mse[0], c))
+    best = min(range(3), key=lambda j: alone[j][0])
+    assert alone[0][0] > 10 * alone[best][0]  # the spoiled draw is far worse
+    assert rows[0]["controller.restart_choice"] == best != 0
+    assert rows[0]["controller.restart_mse"] == pytest.approx(alone[best][0], rel=1e-6)
+    for k, v in alone[best][1].state_dict().items():  # it carries on from its trained weights
+        assert torch.allclose(chosen.state_dict()[k], v, rtol=1e-6, atol=1e-9), k
+
+
+def test_one_restart_is_the_run_without_restarts():
+    parts, rc = _restart_setup("controller.restarts=1")
+    parts4, rc4 = _restart_setup("controller.restarts=4")
+    one, four = build_member(parts, rc, 3), build_member(parts4, rc4, 3)
+    assert len(one.controllers) == 1 and len(four.controllers) == 4
+    assert torch.equal(one.q0_train, four.q0_train)  # the extra draws come after the start poses
+    for k, v in one.controllers[0].state_dict().items():
+        assert torch.equal(four.controllers[0].state_dict()[k], v)
+    assert not torch.equal(four.controllers[1].V, four.controllers[0].V)

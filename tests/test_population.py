@@ -71,19 +71,21 @@ def _stack_data(ds):
 
 def test_members_start_from_the_single_runs_data_and_weights():
     parts, rc = _setup(population=3, seed=4)
-    assert rc.restarts > 1  # the identification's start candidates are compared too
+    assert rc.restarts > 1 and rc.controller.restarts > 1  # the start candidates are compared too
     ms = [build_member(parts, rc, s) for s in rc.seeds]
     data = _stack_data([m.data for m in ms])
-    # how the run stacks them: the members' controllers, and every member's candidates
+    # how the run stacks them: every member's predictor and controller candidates
     cands = Members([p for m in ms for p in m.predictors])
-    ctrls = Members([m.controller for m in ms])
-    assert cands.stacked and cands.n == 3 * rc.restarts and ctrls.n == 3
+    ctrls = Members([c for m in ms for c in m.controllers])
+    kc = rc.controller.restarts
+    assert cands.stacked and cands.n == 3 * rc.restarts and ctrls.n == 3 * kc
     for i, s in enumerate(rc.seeds):
         one = build_member(parts, dataclasses.replace(rc, seed=s, population=1), s)
         assert torch.equal(data.u[i], one.data.u) and torch.equal(data.q[i], one.data.q)
         assert torch.equal(ms[i].validation.q, one.validation.q)
         assert torch.equal(ms[i].ref_train.q_ext, one.ref_train.q_ext) and torch.equal(ms[i].q0_train, one.q0_train)
-        pairs = [(ctrls, i, one.controller)] + [(cands, i * rc.restarts + j, p) for j, p in enumerate(one.predictors)]
+        pairs = ([(ctrls, i * kc + j, c) for j, c in enumerate(one.controllers)]
+                 + [(cands, i * rc.restarts + j, p) for j, p in enumerate(one.predictors)])
         for members, row, model in pairs:
             sd = members.state_dict()
             for k, v in model.state_dict().items():
@@ -105,7 +107,7 @@ def _first_updates(parts, rc, stage: str, epochs: int = 5):
         cfg = dataclasses.replace(cc.stage, epochs=epochs, updates_per_epoch=1, stop_at_mse=None, keep_best=False)
 
         def train(ms, stacked):
-            c = Members([m.controller for m in ms], stacked)
+            c = Members([m.controllers[0] for m in ms], stacked)
             p = Members([m.predictors[0] for m in ms], stacked)
             stack = (lambda xs: torch.stack(xs)) if stacked else (lambda xs: xs[0])
             res = train_controller(c, p if cc.jacobian == "predictor" else None, parts.robot,
@@ -125,7 +127,7 @@ def _first_updates(parts, rc, stage: str, epochs: int = 5):
     pop, res = train([build_member(parts, rc, s) for s in rc.seeds], True)
     worst_w = worst_h = 0.0
     for i, s in enumerate(rc.seeds):
-        start = Members([build_member(parts, rc, s).controller if stage == "controller"
+        start = Members([build_member(parts, rc, s).controllers[0] if stage == "controller"
                          else build_member(parts, rc, s).predictors[0]]).state_dict()
         one, r1 = train([build_member(parts, rc, s)], False)
         assert any(not torch.equal(v, start[k]) for k, v in one.state_dict().items()), "nothing was trained"
@@ -232,7 +234,7 @@ def test_member_that_reaches_stop_at_mse_stops_alone():
         ms = [build_member(parts, rc, s) for s in seeds]
         for m, s in zip(ms, seeds):
             m.predictors[0].load_state_dict(trained[s])
-        c, p = Members([m.controller for m in ms], stacked), Members([m.predictors[0] for m in ms], stacked)
+        c, p = Members([m.controllers[0] for m in ms], stacked), Members([m.predictors[0] for m in ms], stacked)
         stack = (lambda xs: torch.stack(xs)) if stacked else (lambda xs: xs[0])
         return c, train_controller(c, p, parts.robot, stack([m.ref_train.q_ext for m in ms]),
                                    stack([m.q0_train for m in ms]), ms[0].ref_train.n_steps, cfg,

@@ -13,6 +13,7 @@ predictor:
   features: pose           # the paper's inputs [VR, VL, x, y, theta]
 controller:
   epochs: 5329
+  restarts: 1               # one controller, trained from its draw
   lr: 0.1
   mode: per_pattern
   horizon: 1               # the paper's greedy one-step loss (eq. 32)

@@ -11,4 +11,5 @@ identification:
     epochs: 2
 controller:
   epochs: 3
+  restart_epochs: 1
   train_periods: 0.3
