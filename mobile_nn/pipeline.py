@@ -255,27 +255,30 @@ def best_starts(ms: list[Member], cfg: RunConfig) -> list[Predictor]:
 def best_controllers(ms: list[Member], preds: Members, robot: Unicycle, cfg: RunConfig,
                      per_seed: list[dict]) -> list[Controller]:
     """Multi-start controller training: every member's ``controller.restarts`` initial
-    controllers train together, each through its member's frozen predictor, for
+    controllers train, each through its member's frozen predictor, for
     ``controller.restart_epochs`` epochs, and each member keeps the one of lowest
     closed-loop tracking MSE (some draws start far off, and from there the
     least-squares steps settle slowly or in a chattering local minimum; a few epochs tell
-    them apart). Adds ``controller.restart_choice`` and ``controller.restart_mse`` to
-    ``per_seed``."""
-    cc, k = cfg.controller, cfg.controller.restarts
-    cands = Members([c for m in ms for c in m.controllers], stacked=True)
-    through = Members([p for p in map(preds.member, range(preds.n)) for _ in range(k)], stacked=True)
-    rep = lambda xs: torch.stack([x for x in xs for _ in range(k)])  # noqa: E731
+    them apart). Candidate j of every member trains in one batch, the main stage's, so a
+    population's Jacobians stay the main stage's size. Adds ``controller.restart_choice``
+    and ``controller.restart_mse`` to ``per_seed``."""
+    cc, stacked = cfg.controller, preds.stacked
     stage = dataclasses.replace(cc.stage, epochs=cc.restart_epochs, keep_best=True, stop_at_mse=None)
-    res = train_controller(cands, through, robot, rep([m.ref_train.q_ext for m in ms]), rep([m.q0_train for m in ms]),
-                           ms[0].ref_train.n_steps, stage, frame=cc.frame, jacobian=cc.jacobian,
-                           progress=cfg.progress, stage="restarts", horizon=cc.horizon,
-                           smoothness_weight=cc.smoothness_weight)
-    mse = torch.tensor(res.best_mse).reshape(len(ms), k)
+    q_ref, q0 = _stack([m.ref_train.q_ext for m in ms], stacked), _stack([m.q0_train for m in ms], stacked)
+    trained, mse = [], []
+    for j in range(cc.restarts):
+        c = Members([m.controllers[j] for m in ms], stacked)
+        res = train_controller(c, preds, robot, q_ref, q0, ms[0].ref_train.n_steps, stage, frame=cc.frame,
+                               jacobian=cc.jacobian, progress=cfg.progress, stage=f"restart{j}",
+                               horizon=cc.horizon, smoothness_weight=cc.smoothness_weight)
+        trained.append(c)
+        mse.append(res.best_mse)
+    mse = torch.tensor(mse, dtype=torch.float64).T  # (members, restarts)
     mse = torch.where(mse.isfinite(), mse, torch.inf)
-    pick = mse.argmin(-1)
-    for row, j, v in zip(per_seed, pick.tolist(), mse.min(-1).values.tolist()):
+    pick = mse.argmin(-1).tolist()
+    for row, j, v in zip(per_seed, pick, mse.min(-1).values.tolist()):
         row.update({"controller.restart_choice": j, "controller.restart_mse": v})
-    return [cands.member(i * k + j) for i, j in enumerate(pick.tolist())]
+    return [trained[j].member(i) for i, j in enumerate(pick)]
 
 
 def predictor_metrics(preds: Members, data: ExcitationData, val: ExcitationData) -> list[dict]:
