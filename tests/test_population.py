@@ -258,7 +258,7 @@ def runs(tmp_path_factory):
     """A population of 3 and the single runs of its seeds (in process: train_main on the
     composed config, as scripts/train.py calls it)."""
     def make(root):
-        over = ("controller.epochs=6",)
+        over = ("controller.epochs=6", "controller.restarts=2", "controller.restart_epochs=2")  # restarts too
         train_main(_compose(*over, "population=3", "seed=4"), root / "pop")
         for s in (4, 5, 6):
             train_main(_compose(*over, f"seed={s}"), root / f"single_{s}")
@@ -276,6 +276,7 @@ def test_members_equal_single_runs(runs):
     assert len(m["population.per_seed"]) == 3
     for row, s in zip(m["population.per_seed"], (4, 5, 6)):
         assert row["seed"] == s and row["status"] == "ok"
+        assert row["controller.restart_choice"] == singles[s]["controller.restart_choice"], s
         assert _same_run(row, singles[s]) == [], s
         # ... and not another seed's run
         for other in {4, 5, 6} - {s}:
