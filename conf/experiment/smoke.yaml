@@ -5,6 +5,7 @@ excitation:
   n_patterns: 40
   batch: 4000
 identification:
+  restart_epochs: 2
   series_parallel:
     epochs: 5
   parallel:
