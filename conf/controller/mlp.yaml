@@ -13,14 +13,14 @@ model:
   init_scale: 0.5
   v_max: ${..v_max}
 v_max: null                # actuator bound (m/s): outputs pass through v_max*tanh(u/v_max), in training too
-epochs: 50                 # one epoch = one rollout along the reference, then updates_per_epoch updates
+epochs: 45                 # one epoch = one rollout along the reference, then updates_per_epoch updates
 lr: 1.0
 mode: batched              # batched | per_pattern (one SGD step per control step, the paper)
 schedule: constant
 lr_final: 1.0
 keep_best: true            # keep the epoch with the lowest closed-loop tracking MSE
-restarts: 4                # initial controllers tried per run, trained together for restart_epochs;
-restart_epochs: 3          #   the one tracking best is trained on (some draws start far off)
+restarts: 4                # initial controllers tried per run, each trained for restart_epochs;
+restart_epochs: 5          #   the one tracking best is trained on (some draws start far off)
 updates_per_epoch: 1
 frame: exact               # exact | literal (eq. 42/48 as printed)
 jacobian: predictor        # predictor (the paper) | plant (ablation: true kinematics); or jacobian=plant
