@@ -68,8 +68,7 @@ class Kanayama(TrackingController):
     name = "kanayama"
 
     def __init__(self, K_x: float = 5.0, K_theta: float = 8.0, K_y: float | None = None,
-                 L: float = 0.306, v_max: float | None = None, target: str = "current",
-                 name: str | None = None):
+                 L: float = 0.306, v_max: float | None = None, target: str = "current", name: str | None = None):
         p, c = "controller.tracker.", ConfigError
         self.K_x, self.K_theta = number(p + "K_x", K_x, 0, error=c), number(p + "K_theta", K_theta, 0, error=c)
         self.K_y = self.K_theta ** 2 / 4.0 if K_y is None else number(p + "K_y", K_y, 0, error=c)
@@ -199,8 +198,7 @@ class NMPC(TrackingController):
         nlp = {"x": x, "p": P, "f": ca.sumsqr(r)}
         if self.solver_name == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes",
-                    "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol,
-                    "error_on_fail": False}
+                    "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol, "error_on_fail": False}
             self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
         else:
             qp = self.solver_name.split("_", 1)[1]

@@ -61,8 +61,7 @@ def run_episode(tracker: TrackingController, plant: Unicycle, ref: Reference, q0
     st = lambda x: x.detach().numpy()  # noqa: E731
     return Episode(t=ref.t.numpy(), q=st(loop.q), q_ref=ref.q.numpy(), q_measured=st(loop.q_measured),
                    u=st(loop.u), u_cmd=st(loop.u_cmd), Ts=act.plant.Ts, L=act.plant.L, period_steps=ref.period_steps,
-                   compute_time_s=tracker.compute_time_s, failures=int(tracker.failures),
-                   controller=tracker.name)
+                   compute_time_s=tracker.compute_time_s, failures=int(tracker.failures), controller=tracker.name)
 
 
 def episode_metrics(ep: Episode) -> dict:

@@ -8,6 +8,7 @@ tensors are stacked (:class:`~mobile_nn.members.Members`) and the trainers run u
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import math
 import shutil
@@ -29,6 +30,7 @@ from .identification import StageResult, h_step_mse, pose_sq_error, predictor_ms
 from .members import Members, call
 from .metrics import tracking_metrics
 from .models.base import Controller, Predictor
+from .optim import StageConfig
 from .population import summarise
 from .robot import Unicycle, body_to_wheels
 from .scaling import Scaling
@@ -39,8 +41,7 @@ from .trajectories import Reference, Trajectory
 __all__ = ["Parts", "run_training", "seed_generators", "PAPER"]
 
 #: The paper's reported figures (section 4).
-PAPER = {"predictor.series_parallel_mse": 5e-4, "predictor.parallel_mse": 7.3e-6,
-         "controller.train_mse": 3.1e-3}
+PAPER = {"predictor.series_parallel_mse": 5e-4, "predictor.parallel_mse": 7.3e-6, "controller.train_mse": 3.1e-3}
 
 
 @dataclass
@@ -87,7 +88,8 @@ def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
     scaling = Scaling.from_design(exc.u_range, exc.box, robot.Ts, robot.L, q_data=data.q)
     predictors = [parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
                   for _ in range(cfg.restarts)]
-    controllers = [parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)]
+    new_controller = functools.partial(parts.make_controller, scaling=scaling, generator=g_ctrl, dtype=dtype)
+    controllers = [new_controller()]
     traj, cc = parts.trajectory, cfg.controller
     if hasattr(traj, "batch"):
         # a random draw of references, one per training robot; evaluate on the first
@@ -101,8 +103,7 @@ def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
             offsets = torch.randn((cc.train_robots - 1, 3), generator=g_ctrl, dtype=dtype)
             q0_train = torch.cat((q0[None], q0 + offsets * torch.as_tensor(list(cc.start_noise), dtype=dtype)))
     # drawn after the start poses, so that restarts=1 is the run as it was without them
-    controllers += [parts.make_controller(scaling=scaling, generator=g_ctrl, dtype=dtype)
-                    for _ in range(cc.restarts - 1)]
+    controllers += [new_controller() for _ in range(cc.restarts - 1)]
     return Member(seed, data, val, predictors, controllers, ref_train, q0_train, ref, q0)
 
 
@@ -111,8 +112,7 @@ def _stack(xs: list[torch.Tensor], stacked: bool) -> torch.Tensor:
 
 
 def _data(ds: list[ExcitationData], stacked: bool) -> ExcitationData:
-    return ExcitationData(_stack([d.u for d in ds], stacked), _stack([d.q for d in ds], stacked),
-                          ds[0].trials)
+    return ExcitationData(_stack([d.u for d in ds], stacked), _stack([d.q for d in ds], stacked), ds[0].trials)
 
 
 def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool = False) -> dict:
@@ -159,12 +159,9 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
         ms = [build_member(parts, cfg, s) for s in cfg.seeds]
         timing["setup"] = time.perf_counter() - t
         data, val = _data([m.data for m in ms], stacked), _data([m.validation for m in ms], stacked)
-        if cfg.restarts > 1:
-            t = time.perf_counter()
-            preds = Members(best_starts(ms, cfg), stacked)
-            timing["restarts"] = time.perf_counter() - t
-        else:
-            preds = Members([m.predictors[0] for m in ms], stacked)
+        t = time.perf_counter()
+        preds = Members(best_starts(ms, cfg) if cfg.restarts > 1 else [m.predictors[0] for m in ms], stacked)
+        timing["restarts"] = time.perf_counter() - t
 
         # ---------------------------------------------------------------- identification
         sp = stage("series_parallel", preds, lambda ck: train_predictor(
@@ -182,17 +179,12 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
             per_seed[i].update(jacobian_metrics(preds.member(i), parts.robot, m.ref))
         before = preds.state_dict()
         cc = cfg.controller
-        if cc.restarts > 1 and cc.stage.epochs > 0:  # no controller training: no candidates either
-            t = time.perf_counter()
-            ctrls = Members(best_controllers(ms, preds, parts.robot, cfg, per_seed), stacked)
-            timing["controller_restarts"] = time.perf_counter() - t
-        else:
-            ctrls = Members([m.controllers[0] for m in ms], stacked)
-        ctrl = stage("controller", ctrls, lambda ck: train_controller(
-            ctrls, preds, parts.robot, _stack([m.ref_train.q_ext for m in ms], stacked),
-            _stack([m.q0_train for m in ms], stacked), ms[0].ref_train.n_steps, cc.stage, frame=cc.frame,
-            jacobian=cc.jacobian, log=log, progress=cfg.progress, checkpoint=ck, horizon=cc.horizon,
-            smoothness_weight=cc.smoothness_weight))
+        t = time.perf_counter()  # no controller training: no candidates either
+        ctrls = Members(best_controllers(ms, preds, parts.robot, cfg, per_seed) if cc.restarts > 1 and cc.stage.epochs
+                        else [m.controllers[0] for m in ms], stacked)
+        timing["controller_restarts"] = time.perf_counter() - t
+        ctrl = stage("controller", ctrls, lambda ck: fit_controllers(
+            ctrls, preds, parts.robot, ms, cfg, cc.stage, log=log, checkpoint=ck))
         if ctrl.target_reached_unix is not None:
             timing["target_reached_unix"] = ctrl.target_reached_unix
         if not all(torch.equal(before[k], v) for k, v in preds.state_dict().items()):
@@ -252,30 +244,28 @@ def best_starts(ms: list[Member], cfg: RunConfig) -> list[Predictor]:
     return [cands.member(i * k + int(j)) for i, j in enumerate(mse.argmin(-1))]
 
 
+def fit_controllers(ctrls: Members, preds: Members, robot: Unicycle, ms: list[Member], cfg: RunConfig,
+                    settings: StageConfig, **kw) -> StageResult:
+    """:func:`~mobile_nn.control.train_controller` on the members' references and start poses."""
+    cc, st = cfg.controller, preds.stacked
+    return train_controller(ctrls, preds, robot, _stack([m.ref_train.q_ext for m in ms], st),
+                            _stack([m.q0_train for m in ms], st), ms[0].ref_train.n_steps, settings, frame=cc.frame,
+                            jacobian=cc.jacobian, progress=cfg.progress, horizon=cc.horizon,
+                            smoothness_weight=cc.smoothness_weight, **kw)
+
+
 def best_controllers(ms: list[Member], preds: Members, robot: Unicycle, cfg: RunConfig,
                      per_seed: list[dict]) -> list[Controller]:
-    """Multi-start controller training: every member's ``controller.restarts`` initial
-    controllers train, each through its member's frozen predictor, for
-    ``controller.restart_epochs`` epochs, and each member keeps the one of lowest
-    closed-loop tracking MSE (some draws start far off, and from there the
-    least-squares steps settle slowly or in a chattering local minimum; a few epochs tell
-    them apart). Candidate j of every member trains in one batch, the main stage's, so a
-    population's Jacobians stay the main stage's size. Adds ``controller.restart_choice``
-    and ``controller.restart_mse`` to ``per_seed``."""
-    cc, stacked = cfg.controller, preds.stacked
-    stage = dataclasses.replace(cc.stage, epochs=cc.restart_epochs, keep_best=True, stop_at_mse=None)
-    q_ref, q0 = _stack([m.ref_train.q_ext for m in ms], stacked), _stack([m.q0_train for m in ms], stacked)
-    trained, mse = [], []
-    for j in range(cc.restarts):
-        c = Members([m.controllers[j] for m in ms], stacked)
-        res = train_controller(c, preds, robot, q_ref, q0, ms[0].ref_train.n_steps, stage, frame=cc.frame,
-                               jacobian=cc.jacobian, progress=cfg.progress, stage=f"restart{j}",
-                               horizon=cc.horizon, smoothness_weight=cc.smoothness_weight)
-        trained.append(c)
-        mse.append(res.best_mse)
-    mse = torch.tensor(mse, dtype=torch.float64).T  # (members, restarts)
-    mse = torch.where(mse.isfinite(), mse, torch.inf)
-    pick = mse.argmin(-1).tolist()
+    """Multi-start controller training: each member's ``controller.restarts`` initial controllers
+    train ``controller.restart_epochs`` epochs through its frozen predictor, and it keeps the one
+    tracking best (from some draws the least-squares steps settle slowly or in a chattering
+    minimum). Candidate j of all members is one batch; adds ``controller.restart_choice``/``_mse``."""
+    cc = cfg.controller
+    settings = dataclasses.replace(cc.stage, epochs=cc.restart_epochs, keep_best=True, stop_at_mse=None)
+    trained = [Members([m.controllers[j] for m in ms], preds.stacked) for j in range(cc.restarts)]
+    mse = torch.tensor([fit_controllers(c, preds, robot, ms, cfg, settings, stage=f"restart{j}").best_mse
+                        for j, c in enumerate(trained)], dtype=torch.float64).T.nan_to_num(nan=math.inf)
+    pick = mse.argmin(-1).tolist()  # (members,) from (members, restarts)
     for row, j, v in zip(per_seed, pick, mse.min(-1).values.tolist()):
         row.update({"controller.restart_choice": j, "controller.restart_mse": v})
     return [trained[j].member(i) for i, j in enumerate(pick)]

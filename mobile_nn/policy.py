@@ -37,8 +37,7 @@ from .trajectories import TRAJECTORIES, Reference, Trajectory
 from . import trajectories as _trajectories
 
 __all__ = ["Policy", "load_policy", "load_models", "build_trajectory", "ControllerGraph",
-           "export", "export_pt2", "export_onnx", "EXPORT_FORMATS", "INPUT_NAMES",
-           "PREDICTOR_INPUT_NAMES"]
+           "export", "export_pt2", "export_onnx", "EXPORT_FORMATS", "INPUT_NAMES", "PREDICTOR_INPUT_NAMES"]
 
 #: ``pt2`` (torch.export, the default), ``onnx`` (dynamo exporter)
 EXPORT_FORMATS = ("pt2", "onnx")
@@ -309,8 +308,7 @@ def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None
     return Policy(controller, predictor, Ts=robot.Ts, L=robot.L, trajectory=trajectory, adapt=adapt,
                   adapt_lr=pick(adapt_lr, "adapt_lr", 0.01),
                   adapt_optimizer=pick(adapt_optimizer, "adapt_optimizer", "sgd"),
-                  adapt_error=pick(adapt_error, "adapt_error", None),
-                  frame=pick(frame, "frame", "exact"))
+                  adapt_error=pick(adapt_error, "adapt_error", None), frame=pick(frame, "frame", "exact"))
 
 
 # ---------------------------------------------------------------------------- export
@@ -492,12 +490,12 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
                 predictor: bool = True, opset: int = 18) -> list[Path]:
     """ONNX through the dynamo-based exporter (``torch.onnx.export(..., dynamo=True)``).
 
-    Two files (default opset 18, the exporter's lowest native one): ``path`` holds the
-    fused controller (inputs pose, q_ref1, q_ref2, u_prev; output u), ``<stem>.predictor.onnx``
-    beside it the predictor step (inputs u, q_in, hco, h; outputs q_next, hco_next, h_next),
-    if the run has one and ``predictor`` is true. The batch axis is dynamic; export metadata
-    is in each model's ``metadata_props["mobile_nn"]`` (JSON). With onnxruntime installed the
-    files are run and compared with PyTorch before they are written.
+    Two files (default opset 18, the exporter's lowest native one): ``path`` holds the fused
+    controller (inputs pose, q_ref1, q_ref2, u_prev; output u), ``<stem>.predictor.onnx``
+    beside it the predictor step (inputs u, q_in, hco, h; outputs q_next, hco_next, h_next), if
+    the run has one and ``predictor`` is true. The batch axis is dynamic; export metadata is in
+    each model's ``metadata_props["mobile_nn"]`` (JSON). With onnxruntime installed the files
+    are run and compared with PyTorch before they are written.
     """
     try:
         import onnx

@@ -93,8 +93,7 @@ class HybridPRBS:
                 v = [list(a) if isinstance(a, (list, tuple)) else a for a in v]
             raise ValueError(f"excitation.{key}={v!r}: {why}")
 
-        for key, low in (("n_patterns", 2), ("n_sequences", 1), ("small_hold", 1), ("batch", 1),
-                         ("max_trials", 1)):
+        for key, low in (("n_patterns", 2), ("n_sequences", 1), ("small_hold", 1), ("batch", 1), ("max_trials", 1)):
             if not is_int(getattr(self, key), low):
                 fail(key, f"must be an integer >= {low}")
         if not (reals(self.level_range, 2) and self.level_range[0] < self.level_range[1]):

@@ -24,8 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from .checkpoint import atomic_write_bytes, write_json
 from .checks import is_real
 
-__all__ = ["objective_value", "file_stamp", "record_failure", "collect_rows", "write_summary",
-           "SweepSummary"]
+__all__ = ["objective_value", "file_stamp", "record_failure", "collect_rows", "write_summary", "SweepSummary"]
 
 DEFAULT_OBJECTIVE = "tracking.mse"
 SUMMARY_METRICS = ("tracking.mse", "tracking.position_rmse")

@@ -38,8 +38,7 @@ class TrackingController(abc.ABC):
     def act(self, k: int, q: torch.Tensor, ref: Reference) -> torch.Tensor:
         """Wheel speeds (..., 2) for sample k given the measured pose ``q`` (..., 3)."""
 
-    def observe(self, k: int, q: torch.Tensor, u: torch.Tensor, q_next: torch.Tensor,
-                ref: Reference) -> None:
+    def observe(self, k: int, q: torch.Tensor, u: torch.Tensor, q_next: torch.Tensor, ref: Reference) -> None:
         """Called after the plant moved: measured pose before/after and the command.
         Learning controllers adapt here; the default does nothing."""
 

@@ -130,8 +130,7 @@ class Trajectory:
             return [float(v) for v in self.q0]
         return self.reference(1, 0.1).q[0].tolist()
 
-    def reference(self, n_steps: int, Ts: float, lookahead: int = 8,
-                  dtype: torch.dtype = torch.float64) -> Reference:
+    def reference(self, n_steps: int, Ts: float, lookahead: int = 8, dtype: torch.dtype = torch.float64) -> Reference:
         """Sample k = 0..n_steps (+ lookahead) at interval Ts."""
         if n_steps < 1:
             raise ValueError(f"a reference needs at least one step, got n_steps={n_steps}")

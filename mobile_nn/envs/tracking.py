@@ -385,8 +385,7 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
         reward = float(self._core.reward(self._q, self._k)[0])
         truncated = self.k >= self._core.n_steps
         self._record(self._q)
-        return (self._core.observation(self._q_meas, self._k)[0], reward, False, truncated,
-                self._info(u_cmd, u))
+        return (self._core.observation(self._q_meas, self._k)[0], reward, False, truncated, self._info(u_cmd, u))
 
     def close(self) -> None:
         self.close_extras()
@@ -404,8 +403,8 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
     a robot's episode ended resets that robot from its own generator, ignores its action and
     returns reward 0; its ``command``/``applied`` rows are NaN. ``max_episode_steps`` (what
     ``gymnasium.make_vec`` passes from the registered spec; None or -1: no limit) truncates
-    longer episodes, as ``gymnasium.make``'s TimeLimit does for the single env.
-    ``render()`` draws all robots in one frame.
+    longer episodes, as ``gymnasium.make``'s TimeLimit does for the single env. ``render()``
+    draws all robots in one frame.
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}

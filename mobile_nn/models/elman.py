@@ -53,8 +53,7 @@ class ModifiedElman(Predictor):
                  target: str = "increment", features: str = "pose",
                  alpha_range: Sequence[float] = (0.0, 1.0), beta_range: Sequence[float] = (0.0, 1.0),
                  context_gain_max: float | None = 2.0, init_scale: float = 0.5,
-                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
-                 name: str = "elman"):
+                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64, name: str = "elman"):
         super().__init__()
         check_predictor_args(hidden, features, FEATURES)
         if target not in ("increment", "absolute"):

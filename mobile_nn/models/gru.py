@@ -21,8 +21,7 @@ class GRUPredictor(Predictor):
     """
 
     def __init__(self, scaling: Scaling, hidden: int = 6, features: str = "pose", init_scale: float = 0.5,
-                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
-                 name: str = "gru"):
+                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64, name: str = "gru"):
         super().__init__()
         check_predictor_args(hidden, features, FEATURES)
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
