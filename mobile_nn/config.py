@@ -41,7 +41,7 @@ class ControllerTraining:
     train_robots: int = 1
     start_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
     restarts: int = 1
-    restart_epochs: int = 4
+    restart_epochs: int = 5
 
 
 @dataclass(frozen=True)

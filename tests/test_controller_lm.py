@@ -1,5 +1,6 @@
 """The controller's least-squares training: Levenberg-Marquardt on the H-step residuals,
 the smoothness term and the actuator bound (trained through)."""
+import copy
 import dataclasses
 import functools
 
@@ -16,7 +17,7 @@ from mobile_nn.metrics import tracking_metrics
 from mobile_nn.checkpoint import checkpoint_payload
 from mobile_nn.models import MLPController, from_checkpoint
 from mobile_nn.optim import StageConfig
-from mobile_nn.pipeline import best_controllers, build_member
+from mobile_nn.pipeline import best_controllers, build_member, fit_controllers
 from mobile_nn.trajectories import Lemniscate
 
 F64 = torch.float64
@@ -127,19 +128,13 @@ def test_restarts_keep_the_candidate_that_tracks_best():
     assert len(m.controllers) == 3
     with torch.no_grad():  # spoil the run's own draw: wheel speeds far beyond any reference
         m.controllers[0].Wb.fill_(-40.0)
-    starts = [c.state_dict() for c in m.controllers]
+    starts = copy.deepcopy(m.controllers)  # the restarts train the candidates in place
     rows = [{}]
     chosen, = best_controllers([m], Members([m.predictors[0]]), parts.robot, rc, rows)
     # each candidate trained alone, as the restarts train it
-    alone = []
-    for sd in starts:
-        c = MLPController(chosen.scaling, dtype=F64)
-        c.load_state_dict(sd)
-        stage = dataclasses.replace(rc.controller.stage, epochs=2, keep_best=True, stop_at_mse=None)
-        res = train_controller(Members([c]), Members([m.predictors[0]]), parts.robot, m.ref_train.q_ext,
-                               m.q0_train, m.ref_train.n_steps, stage, horizon=rc.controller.horizon,
-                               smoothness_weight=rc.controller.smoothness_weight, progress=False)
-        alone.append((res.best_mse[0], c))
+    stage = dataclasses.replace(rc.controller.stage, epochs=2, keep_best=True, stop_at_mse=None)
+    alone = [(fit_controllers(Members([c]), Members([m.predictors[0]]), parts.robot, [m], rc, stage).best_mse[0], c)
+             for c in starts]
     best = min(range(3), key=lambda j: alone[j][0])
     assert alone[0][0] > 10 * alone[best][0]  # the spoiled draw is far worse
     assert rows[0]["controller.restart_choice"] == best != 0
