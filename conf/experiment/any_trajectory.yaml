@@ -8,6 +8,6 @@ defaults:
 controller:
   epochs: 120
   # one start: the restarts pick by the first training robot's tracking, the lemniscate's,
-  # and on mixed references that pick was worse on the other shapes (circle 3.7 mm and
+  # and on mixed references that pick (4 starts, 3 epochs each) was worse on the other shapes (circle 3.7 mm and
   # rounded square 4.8 mm, against 1.6 and 2.1 mm from the run's own draw)
   restarts: 1
