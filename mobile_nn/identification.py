@@ -35,32 +35,32 @@ def pose_sq_error(q_ref: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     return d[..., 0] ** 2 + d[..., 1] ** 2 + wrap_angle(d[..., 2]) ** 2
 
 
-def scaled_error(predictor, q_true: torch.Tensor, q_pred: torch.Tensor) -> torch.Tensor:
-    """The pose error in network units (error / largest one-step increment), so that x, y
-    and theta weigh equally in eq. 14; the heading error wrapped."""
+def scaled_error(predictor, q_true: torch.Tensor, q_pred: torch.Tensor, units: str = "network") -> torch.Tensor:
+    """The pose error, the heading's wrapped: in ``network`` units (over the largest one-step
+    increment), so that x, y and theta weigh equally in eq. 14, or ``physical`` (m, rad)."""
     d = q_true - q_pred
     d = torch.cat((d[..., :2], wrap_angle(d[..., 2:])), -1)
-    return d / predictor.d_scale
+    return d / predictor.d_scale if units == "network" else d
 
 
-def _loss(predictor, u, q_in, state, q_t) -> torch.Tensor:
-    """Eq. 14 in network units, mean over the patterns."""
-    return 0.5 * (_residual(predictor, u, q_in, *state, q_t) ** 2).sum(-1).mean()
+def _loss(predictor, u, q_in, state, q_t, units="network") -> torch.Tensor:
+    """Eq. 14, mean over the patterns."""
+    return 0.5 * (_residual(predictor, u, q_in, *state, q_t, units=units) ** 2).sum(-1).mean()
 
 
-def _residual(predictor, u, q_in, *state_and_target) -> torch.Tensor:
+def _residual(predictor, u, q_in, *state_and_target, units="network") -> torch.Tensor:
     """One pattern's residual, whose 0.5 |r|^2 averaged over patterns is :func:`_loss`
     (for Levenberg-Marquardt, truncated gradient)."""
     *state, q_t = state_and_target
     q_hat, _ = predictor.step(u, q_in, tuple(state))
-    return scaled_error(predictor, q_t, q_hat)
+    return scaled_error(predictor, q_t, q_hat, units)
 
 
-def _sequence_errors(predictor, u, q, parallel: bool) -> torch.Tensor:
-    """Every pattern's scaled error of whole sequences (..., T, 3), differentiable through
-    the recurrence (and, in parallel, the fed-back pose): the full gradient of eq. 14."""
+def _sequence_errors(predictor, u, q, parallel: bool, units="network") -> torch.Tensor:
+    """Every pattern's error of whole sequences (..., T, 3), differentiable through the
+    recurrence (and, in parallel, the fed-back pose): the full gradient of eq. 14."""
     pred, _ = _record(predictor, u, q, parallel)
-    return scaled_error(predictor, q[..., 1:, :], pred)
+    return scaled_error(predictor, q[..., 1:, :], pred, units)
 
 
 def _record(predictor, u, q, parallel: bool):
@@ -155,8 +155,7 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
         stage: name used in the progress bar, logs and error messages.
         log: called as ``log(tag, values per member, epoch)`` once per epoch.
         checkpoint: a :class:`~mobile_nn.checkpoint.StageCheckpoint` to resume from and
-            write progress to (None: no checkpoints).
-    """
+            write progress to (None: no checkpoints)."""
     res = StageResult(members.n)
     if cfg.epochs == 0:
         res.final_mse = members.per_member(predictor_mse(members, data, parallel))
@@ -183,7 +182,7 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
             elif is_residual_optimizer(opt):
                 flat = [x.flatten(-3, -2) for x in (data.u, q_in, *state, q_t)]  # one axis of patterns
                 for _ in range(cfg.updates_per_epoch):
-                    opt.step(members, _residual, *flat)
+                    opt.step(members, lambda p, *a: _residual(p, *a, units=cfg.error_units), *flat)
             else:
                 for idx in torch.arange(data.u.shape[-2]).tensor_split(cfg.updates_per_epoch):
                     args = (data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
@@ -191,14 +190,14 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
 
                     def closure():
                         opt.zero_grad(set_to_none=True)
-                        loss = call(_loss, [members], *args)
+                        loss = call(lambda p, *a: _loss(p, *a, units=cfg.error_units), [members], *args)
                         loss.sum().backward()  # members share no weights: each gets its own gradient
                         check_finite(loss, params, stage, ep)
                         return loss
                     opt.step(closure)
         else:
             # online MSE accumulated while the weights moved: the snapshot is the end-of-epoch one
-            mse = _per_pattern_epoch(members, data, opt, parallel, params, stage, ep)
+            mse = _per_pattern_epoch(members, data, opt, parallel, params, stage, ep, cfg.error_units)
             res.record(mse, ep, members, cfg.keep_best, stage)
         if log is not None:
             log(f"predictor/{stage}_mse", mse, ep)
@@ -216,14 +215,15 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
 def _full_gradient_updates(members: Members, data, cfg: StageConfig, opt, parallel, params, stage, ep) -> None:
     """``updates_per_epoch`` steps on the full-gradient loss: Levenberg-Marquardt on every
     sequence's residuals, or a gradient optimiser on consecutive chunks of the sequences."""
+    err = lambda p, u, q: _sequence_errors(p, u, q, parallel, cfg.error_units)  # noqa: E731
     if is_residual_optimizer(opt):
         for _ in range(cfg.updates_per_epoch):
-            opt.step(members, lambda p, u, q: _sequence_errors(p, u, q, parallel).flatten(-2), data.u, data.q)
+            opt.step(members, lambda p, u, q: err(p, u, q).flatten(-2), data.u, data.q)
         return
     for idx in torch.arange(data.u.shape[-3]).tensor_split(min(cfg.updates_per_epoch, data.u.shape[-3])):
         def closure():
             opt.zero_grad(set_to_none=True)
-            loss = call(lambda p, u, q: 0.5 * (_sequence_errors(p, u, q, parallel) ** 2).sum(-1).mean(), [members],
+            loss = call(lambda p, u, q: 0.5 * (err(p, u, q) ** 2).sum(-1).mean(), [members],
                         data.u[..., idx, :, :], data.q[..., idx, :, :])
             loss.sum().backward()
             check_finite(loss, params, stage, ep)
@@ -231,13 +231,13 @@ def _full_gradient_updates(members: Members, data, cfg: StageConfig, opt, parall
         opt.step(closure)
 
 
-def _per_pattern_epoch(members: Members, data, opt, parallel, params, stage, ep) -> list[float]:
+def _per_pattern_epoch(members: Members, data, opt, parallel, params, stage, ep, units) -> list[float]:
     """The paper's rule: one gradient step after every pattern, state carried forward."""
     S, T = data.u.shape[-3], data.u.shape[-2]
 
     def step(p, u, q_in, state, q_next):
         q_hat, new_state = p.step(u, q_in, state)
-        return 0.5 * (scaled_error(p, q_next, q_hat) ** 2).sum(-1), q_hat, new_state
+        return 0.5 * (scaled_error(p, q_next, q_hat, units) ** 2).sum(-1), q_hat, new_state
 
     sq = 0.0
     for s in range(S):

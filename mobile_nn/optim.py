@@ -14,6 +14,7 @@ __all__ = ["StageConfig", "make_optimizer", "lr_at", "check_finite"]
 
 SCHEDULES = ("constant", "cosine")
 GRADIENTS = ("truncated", "full")
+UNITS = ("network", "physical")
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,9 @@ class StageConfig:
         keep_best: restore the weights of the epoch with the lowest monitored MSE.
         updates_per_epoch: with ``batched``, split the patterns into this many
             consecutive chunks, one update each.
+        error_units: identification only: the units of eq. 14's pose error, ``network``
+            (each component over its largest one-step increment, so x, y and theta weigh
+            alike) or ``physical`` (m and rad, the units the reported MSEs are in).
         stop_at_mse: controller stage only: stop early at the first epoch whose monitored
             closed-loop tracking MSE is <= this (None: run every epoch).
     """
@@ -50,6 +54,7 @@ class StageConfig:
     keep_best: bool = True
     updates_per_epoch: int = 1
     stop_at_mse: float | None = None
+    error_units: str = "network"
 
     def __post_init__(self):
         # each test checks the type first: a string gives this ValueError, never a TypeError
@@ -63,6 +68,7 @@ class StageConfig:
                 ("lr_final", is_real(self.lr_final) and 0 < self.lr_final <= 1, "in (0, 1]"),
                 ("updates_per_epoch", type(self.updates_per_epoch) is int and self.updates_per_epoch >= 1,
                  "an integer >= 1"),
+                ("error_units", self.error_units in UNITS, f"one of {UNITS}"),
                 ("keep_best", isinstance(self.keep_best, bool), "true or false"),
                 ("stop_at_mse", self.stop_at_mse is None or (is_real(self.stop_at_mse) and self.stop_at_mse > 0),
                  "a positive finite number or null")):

@@ -8,7 +8,7 @@ import torch
 
 from mobile_nn.control import rollout, train_controller
 from mobile_nn.errors import Diverged
-from mobile_nn.identification import predictor_mse, train_predictor
+from mobile_nn.identification import pose_sq_error, predictor_mse, train_predictor
 from mobile_nn.lm import LevenbergMarquardt
 from mobile_nn.members import Members
 from mobile_nn.metrics import tracking_metrics
@@ -111,6 +111,22 @@ def test_series_parallel_training_reduces_mse(scaling, data, name):
     assert mse1 < 0.9 * mse0, (mse0, mse1, res.history)
     assert [e for _, _, e in log] == list(range(5))
     assert all(tag == "predictor/sp_mse" and len(v) == 1 for tag, v, _ in log)  # one value per member
+
+
+@pytest.mark.parametrize("units", ["physical", "network"])
+def test_physical_error_units_descend_the_reported_free_run_mse(scaling, data, trained_predictor, units):
+    """error_units=physical: the full-gradient step descends 0.5 x the reported free-run MSE
+    (m^2 + rad^2) itself; network units weigh the heading otherwise, so their step differs."""
+    p = trained_predictor
+    start = {k: v.detach().clone() for k, v in p.named_parameters()}
+    pred, _ = p.record_states(data.u, data.q, q0=data.q[..., 0, :], parallel=True)
+    grads = torch.autograd.grad(0.5 * pose_sq_error(data.q[..., 1:, :], pred).mean(), list(p.parameters()))
+    lr = 1e-3
+    _train_p(p, data, StageConfig(epochs=1, lr=lr, optimizer=SGD, gradient="full", error_units=units,
+                                  keep_best=False), parallel=True, stage="par")
+    step = {k: v.detach() - start[k] for k, v in p.named_parameters()}
+    same = all(float((step[k] + lr * g).abs().max()) <= 1e-9 * float(g.abs().max()) * lr for k, g in zip(start, grads))
+    assert same == (units == "physical")
 
 
 def test_parallel_training_reduces_parallel_mse(scaling, data, trained_predictor):

@@ -10,6 +10,7 @@ series_parallel:
     damping: 0.01
   mode: batched            # batched | per_pattern (the paper's rule; needs a first-order optimiser)
   gradient: truncated      # truncated (eq. 15-26: recorded states as inputs) | full (through the recurrence)
+  error_units: network      # network: x, y, theta in units of their largest one-step increment | physical: m, rad
   schedule: constant
   lr_final: 1.0
   keep_best: true
@@ -22,6 +23,7 @@ parallel:
     _partial_: true
   mode: batched
   gradient: truncated
+  error_units: network
   schedule: constant
   lr_final: 1.0
   keep_best: true

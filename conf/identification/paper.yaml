@@ -9,6 +9,7 @@ series_parallel:
     _partial_: true
   mode: per_pattern
   gradient: truncated
+  error_units: network
   schedule: constant
   lr_final: 1.0
   keep_best: false
@@ -21,6 +22,7 @@ parallel:
     _partial_: true
   mode: per_pattern
   gradient: truncated
+  error_units: network
   schedule: constant
   lr_final: 1.0
   keep_best: false
