@@ -14,7 +14,8 @@ tell_classical_v_max: true       # give controllers with a v_max option the scen
 progress: true
 
 # Scenario definitions: a trajectory (name + params), scenario knobs (conf/scenario/default.yaml)
-# and, optionally, train_overrides: the neural runs for that scenario are trained with them
+# and, optionally, neural_adaptive: overrides of the adapting controller there, and
+# train_overrides: the neural runs for that scenario are trained with them
 # (every controller then knows the same actuator bound: NMPC as a constraint, Kanayama
 # clipped, the neural controller through its output bound).
 scenario_defs:
@@ -28,7 +29,11 @@ scenario_defs:
   lemniscate_mismatch: {trajectory: lemniscate, knobs: {periods: 3, mismatch: {L: 0.1, right_wheel: 0.1}}}
   lemniscate_noise: {trajectory: lemniscate, knobs: {noise_std: [0.01, 0.01, 0.02]}}
   lemniscate_saturation: {trajectory: lemniscate, knobs: {v_max: 1.0}, train_overrides: [controller.v_max=1.0]}
-  lemniscate_dynamics: {trajectory: lemniscate, knobs: {periods: 3, dynamics: {kind: first_order}}}
+  # the adapting controller is told the plant's one-sample input delay (the velocity loop),
+  # as the classical ones are told an actuator bound; its rate, 0.01, tracked best of
+  # 1e-3..2e-2 on seeds 0-2 (docs/baselines.md)
+  lemniscate_dynamics: {trajectory: lemniscate, knobs: {periods: 3, dynamics: {kind: first_order}},
+                        neural_adaptive: {adapt_delay: 1, adapt_lr: 0.01}}
 
 hydra:
   run:

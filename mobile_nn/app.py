@@ -197,7 +197,7 @@ def validate(cfg: DictConfig) -> None:
     _positive(cfg, "robot.L", "robot.Ts", "controller.train_periods")
     _positive(cfg, "predictor.init_scale", "controller.model.init_scale", "controller.adapt_lr", required=False)
     _positive(cfg, "predictor.context_gain_max", "controller.v_max", optional=True)
-    _positive(cfg, "checkpoint.every", integer=True, zero=True, required=False)
+    _positive(cfg, "checkpoint.every", "controller.adapt_delay", integer=True, zero=True, required=False)
     _positive(cfg, "controller.smoothness_weight", zero=True, required=False)
     _need(cfg, ("predictor.alpha_range", "predictor.beta_range"), lambda v: reals(v, 2) and 0.0 <= v[0] <= v[1] <= 1.0,
           "[lo, hi] with 0 <= lo <= hi <= 1")
@@ -241,6 +241,8 @@ def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
         sc = StageConfig(optimizer=factory, **plain)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{key}.{e}") from None
+    if key == "controller" and sc.error_units != "network":
+        raise ConfigError(f"{key}.error_units: identification stages only (the controller's loss is eq. 32's)")
     if sc.gradient == "full" and sc.mode != "batched":
         raise ConfigError(f"{key}.gradient=full needs {key}.mode=batched (per-pattern steps truncate by design)")
     residual, lbfgs = is_residual_optimizer(probe), isinstance(probe, torch.optim.LBFGS)
@@ -390,7 +392,8 @@ def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "
         predictor, controller = load_run_models(run_dir)
         try:  # NeuralTracker checks its arguments (the ones not given take its defaults)
             return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)), name=name,
-                                 **{k: ccfg[k] for k in ("adapt_lr", "adapt_optimizer", "frame", "adapt_error")
+                                 **{k: ccfg[k] for k in ("adapt_lr", "adapt_optimizer", "frame", "adapt_error",
+                                                         "adapt_delay")
                                     if k in ccfg})
         except ValueError as e:
             raise ConfigError(str(e)) from None
@@ -437,7 +440,7 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
     for n in names:
         if n not in known:
             raise ConfigError(f"controllers: unknown controller {n!r}; choose from {', '.join(known)}")
-    cases, variant = [], {}
+    cases, variant, adaptive = [], {}, {}
     for s in cfg.scenarios:
         if s not in cfg.scenario_defs:
             raise ConfigError(f"scenarios: unknown scenario {s!r}; defined: {', '.join(cfg.scenario_defs)}")
@@ -451,6 +454,9 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
         if not (isinstance(extra, list) and all(isinstance(o, str) for o in extra)):
             raise ConfigError(f"scenario_defs.{s}.train_overrides: must be a list of override strings")
         variant[s] = tuple(extra)  # the neural runs this scenario is evaluated with
+        adaptive[s] = plain.get("neural_adaptive") or {}
+        if not isinstance(adaptive[s], dict):
+            raise ConfigError(f"scenario_defs.{s}.neural_adaptive: must be a mapping of controller keys")
     seeds = [int(x) for x in cfg.seeds]
     if not seeds:
         raise ConfigError("seeds: needs at least one seed")
@@ -481,8 +487,8 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
 
     def make(name, seed, case):
         if name.startswith("neural"):
-            run, c = runs[seed, variant[case.name]], OmegaConf.merge(
-                mlp, {"adapt": False}, cfg.neural_adaptive if name == "neural_adaptive" else {})
+            extra = (cfg.neural_adaptive, adaptive[case.name]) if name == "neural_adaptive" else ()
+            run, c = runs[seed, variant[case.name]], OmegaConf.merge(mlp, {"adapt": False}, *extra)
         else:
             run, c = None, classical[name].copy()
             if cfg.tell_classical_v_max and case.scenario.v_max is not None and "v_max" in c.tracker:

@@ -62,8 +62,7 @@ class Kanayama(TrackingController):
         target: ``current`` uses q_r(k) with v_r(k), omega_r(k) (the law as published,
             sampled; with the forward-difference reference zero error stays zero);
             ``next`` uses q_r(k+1), as the neural controller does. See the docs for the
-            comparison that chose ``current``.
-    """
+            comparison that chose ``current``."""
 
     name = "kanayama"
 
@@ -139,8 +138,7 @@ class NMPC(TrackingController):
             ``gauss-newton`` (2 J_r^T J_r of the residuals; converges slowly when the
             residuals stay large, e.g. under a tight v_max).
         max_iter: iteration cap of the solver (SQP iterations or IPOPT iterations).
-        tol: IPOPT tolerance (ignored by the SQP solvers, which use their own).
-    """
+        tol: IPOPT tolerance (ignored by the SQP solvers, which use their own)."""
 
     name = "nmpc"
 

@@ -122,8 +122,7 @@ class StageCheckpoint:
         every: epochs between writes (0: only at the end of the stage).
         resume: read an existing checkpoint before training.
         kill_after: fault injection for tests: SIGKILL this process right after the
-            checkpoint of this epoch is written (None: off).
-    """
+            checkpoint of this epoch is written (None: off)."""
 
     def __init__(self, path, every: int = 25, resume: bool = False, kill_after: int | None = None):
         self.path, self.every, self.resume, self.kill_after = Path(path), int(every), resume, kill_after

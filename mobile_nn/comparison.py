@@ -20,15 +20,9 @@ from .trajectories import Trajectory
 __all__ = ["Case", "compare", "summarise", "write_comparison", "METRICS"]
 
 #: row key -> metrics.json key
-METRICS = {
-    "tracking_mse": "tracking.mse",
-    "final_period_position_rmse": "tracking.final_period_position_rmse",
-    "position_rmse": "tracking.position_rmse",
-    "control_effort": "tracking.control_effort",
-    "control_smoothness": "tracking.control_smoothness",
-    "step_time_s": "tracking.step_time_s",
-    "failed_solves": "tracking.failed_solves",
-}
+METRICS = {"tracking_mse": "tracking.mse", **{k: f"tracking.{k}" for k in (
+    "final_period_position_rmse", "position_rmse", "control_effort", "control_smoothness", "step_time_s",
+    "failed_solves")}}
 
 
 @dataclass

@@ -59,8 +59,7 @@ class NeuralPolicy:
         q0: the start pose(s) (..., 3): the robot is at rest before k = 0.
         predictor: run beside the robot (its predictions and states are kept per step
             when ``record``).
-        record: keep every step's previous command, predictions and states.
-    """
+        record: keep every step's previous command, predictions and states."""
 
     def __init__(self, controller: Controller, q_ref: torch.Tensor, q0: torch.Tensor,
                  predictor: Predictor | None = None, record: bool = False):
@@ -115,8 +114,7 @@ def closed_loop(policy: Callable[[int, torch.Tensor], torch.Tensor], plant, q0: 
         measure: ``measure(q) -> q_measured`` (sensor noise); None: exact poses.
         observe: ``observe(k, q_measured, command, q_measured_next)`` after each step.
         progress: a tqdm description, or None for no bar.
-    Autograd records the loop or not, as the caller's context says.
-    """
+    Autograd records the loop or not, as the caller's context says."""
     q = q0
     q_meas = q if measure is None else measure(q)
     qs, qms, us, ucs = [q], [q_meas], [], []
@@ -156,8 +154,7 @@ def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> 
     ``exact``: the true gradient of eq. 32 (the rotation is orthogonal, so the loss is the
     same in either frame). ``literal``: eq. 42/48 as printed, where the robot-frame ex, ey
     multiply the world-frame output weights; implemented as a surrogate whose gradient
-    with respect to q_m is -e_robot.
-    """
+    with respect to q_m is -e_robot."""
     e = robot_frame_error(q_ref, q_m)
     if frame == "exact":
         return 0.5 * (e ** 2).sum(-1)
@@ -208,8 +205,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         predictor: the frozen predictor(s), paired with the controllers; None with
             ``jacobian='plant'``.
         q_ref, q0: reference poses and start poses (a population's with the member
-            dimension in front).
-    """
+            dimension in front)."""
     if frame not in FRAMES:
         raise ValueError(f"controller.frame must be one of {FRAMES}, got {frame!r}")
     if jacobian not in JACOBIANS:

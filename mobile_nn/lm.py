@@ -35,8 +35,7 @@ class LevenbergMarquardt:
         lr: scale of the accepted step (1: the full Gauss-Newton-Levenberg step).
         damping: initial damping.
         increase, decrease: damping factors after a rejected / accepted step.
-        damping_min, damping_max: bounds of the damping.
-    """
+        damping_min, damping_max: bounds of the damping."""
 
     #: the trainers hand it residuals instead of a loss
     needs_residuals = True
@@ -90,8 +89,7 @@ class LevenbergMarquardt:
         Jacobian rows come from reverse mode (:func:`torch.func.jacrev`, k backward rows)
         vmapped over the samples; otherwise from forward mode over the whole batch
         (:func:`torch.func.jacfwd`, one tangent per parameter). Returns the loss per
-        member after the step.
-        """
+        member after the step."""
         names = [k for k, v in members.params.items() if v.requires_grad]
         if self.lam is None:
             shape = (members.n,) if members.stacked else ()

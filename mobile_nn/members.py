@@ -110,8 +110,7 @@ def call(fn: Callable, members: Sequence[Members], *args, in_dims: Sequence[int 
 
     Stacked: ``vmap`` over the members' tensors and over ``args`` along ``in_dims`` (0: a
     member dimension in front, None: shared), the result with the member dimension in
-    front. Single: a plain call.
-    """
+    front. Single: a plain call."""
     if not members[0].stacked:
         return fn(*[m.module for m in members], *args)
     if isinstance(in_dims, int) or in_dims is None:

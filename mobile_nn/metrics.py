@@ -25,14 +25,10 @@ def tracking_metrics(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
     d2 = ex ** 2 + ey ** 2
     sq = d2 + eth ** 2
     du = u[1:] - u[:-1]
-    out = {
-        "mse": float(sq.mean()),
-        "position_rmse": float(d2.mean().sqrt()),
-        "max_position_error": float(d2.sqrt().max()),
-        "heading_rmse": float((eth ** 2).mean().sqrt()),
-        "control_effort": float((u ** 2).sum(-1).mean()),
-        "control_smoothness": float((du ** 2).sum(-1).mean()) if len(du) else 0.0,
-    }
+    out = {"mse": float(sq.mean()), "position_rmse": float(d2.mean().sqrt()),
+           "max_position_error": float(d2.sqrt().max()), "heading_rmse": float((eth ** 2).mean().sqrt()),
+           "control_effort": float((u ** 2).sum(-1).mean()),
+           "control_smoothness": float((du ** 2).sum(-1).mean()) if len(du) else 0.0}
     if period_steps:
         starts = range(0, sq.shape[0], period_steps)
         per_mse = [float(sq[s:s + period_steps].mean()) for s in starts]

@@ -143,13 +143,14 @@ class Policy:
             config mapping, or a fixed :class:`~mobile_nn.trajectories.Reference`. A
             trajectory is sampled as far ahead as ``t`` asks; a Reference ends where it ends.
         L: wheel base in metres (informational; kept for exports and simulation).
-        adapt, adapt_lr, adapt_optimizer, frame, adapt_error: online adaptation, as in
+        adapt, adapt_lr, adapt_optimizer, frame, adapt_error, adapt_delay: online adaptation, as in
             :class:`~mobile_nn.tracking.NeuralTracker` (``adapt_error=None``: its default).
     """
 
     def __init__(self, controller: Controller, predictor: Predictor | None = None, *, Ts: float,
                  trajectory=None, L: float = 0.306, adapt: bool = False, adapt_lr: float = 0.01,
-                 adapt_optimizer: str = "sgd", frame: str = "exact", adapt_error: str | None = None):
+                 adapt_optimizer: str = "sgd", frame: str = "exact", adapt_error: str | None = None,
+                 adapt_delay: int = 0):
         self.controller, self.predictor = controller, predictor
         self.Ts, self.L = number("Ts", Ts, 0, strict=True), float(L)
         self.dtype = next(controller.parameters()).dtype
@@ -166,7 +167,7 @@ class Policy:
         self.adapt = bool(adapt)
         extra = {} if adapt_error is None else {"adapt_error": adapt_error}
         self.tracker = NeuralTracker(controller, predictor, adapt=self.adapt, adapt_lr=adapt_lr,
-                                     adapt_optimizer=adapt_optimizer, frame=frame, **extra)
+                                     adapt_optimizer=adapt_optimizer, frame=frame, adapt_delay=adapt_delay, **extra)
         self._batch: tuple[int, ...] | None = None
         self._last: tuple[int, torch.Tensor] | None = None
 
@@ -281,15 +282,15 @@ class Policy:
 
 def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None = None, *,
                 trajectory=None, adapt_optimizer: str | None = None, adapt_error: str | None = None,
-                frame: str | None = None) -> Policy:
+                frame: str | None = None, adapt_delay: int | None = None) -> Policy:
     """A :class:`Policy` from a run directory of ``scripts/train.py``.
 
     Args:
         run_dir: holds controller.pt, predictor.pt and config.yaml.
         adapt: keep adapting the controller online through the frozen predictor.
-        adapt_lr, adapt_optimizer, adapt_error, frame: the online rule; each defaults to
-            the run's ``controller.<key>`` in config.yaml, else 0.01, ``sgd``, the
-            :class:`~mobile_nn.tracking.NeuralTracker` default and ``exact``.
+        adapt_lr, adapt_optimizer, adapt_error, frame, adapt_delay: the online rule; each
+            defaults to the run's ``controller.<key>`` in config.yaml, else 0.01, ``sgd``,
+            the :class:`~mobile_nn.tracking.NeuralTracker` default, ``exact`` and 0.
         trajectory: what to follow instead of the run's own trajectory: a Trajectory,
             a registry name, a config mapping, or a fixed Reference.
     Raises:
@@ -308,7 +309,8 @@ def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None
     return Policy(controller, predictor, Ts=robot.Ts, L=robot.L, trajectory=trajectory, adapt=adapt,
                   adapt_lr=pick(adapt_lr, "adapt_lr", 0.01),
                   adapt_optimizer=pick(adapt_optimizer, "adapt_optimizer", "sgd"),
-                  adapt_error=pick(adapt_error, "adapt_error", None), frame=pick(frame, "frame", "exact"))
+                  adapt_error=pick(adapt_error, "adapt_error", None), frame=pick(frame, "frame", "exact"),
+                  adapt_delay=pick(adapt_delay, "adapt_delay", 0))
 
 
 # ---------------------------------------------------------------------------- export

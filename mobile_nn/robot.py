@@ -47,8 +47,7 @@ def robot_frame_error(q_ref: torch.Tensor, q: torch.Tensor, wrap: bool = True) -
 
     The rotation is orthogonal, so the squared norm of the position part equals the
     world-frame one; the body frame is what makes a controller input invariant to where
-    the robot is and which way it faces.
-    """
+    the robot is and which way it faces."""
     dx, dy, dth = (q_ref - q).unbind(-1)
     c, s = torch.cos(q[..., 2]), torch.sin(q[..., 2])
     if wrap:
@@ -65,11 +64,8 @@ def accessibility_matrix(theta: torch.Tensor, L: float) -> torch.Tensor:
     """Eq. 9: the matrix [f, g, [f, g]] (..., 3, 3); its determinant is 1/L^2."""
     c, s = torch.cos(theta), torch.sin(theta)
     one, zero = torch.ones_like(theta), torch.zeros_like(theta)
-    rows = [
-        torch.stack((0.5 * c, 0.5 * c, -s / L), dim=-1),
-        torch.stack((0.5 * s, 0.5 * s, c / L), dim=-1),
-        torch.stack((one / L, -one / L, zero), dim=-1),
-    ]
+    rows = [torch.stack(r, dim=-1) for r in ((0.5 * c, 0.5 * c, -s / L), (0.5 * s, 0.5 * s, c / L),
+                                             (one / L, -one / L, zero))]
     return torch.stack(rows, dim=-2)
 
 
@@ -79,8 +75,7 @@ class Unicycle:
 
     Args:
         L: distance between the wheels in metres (paper: 0.306).
-        Ts: sample time in seconds (paper: 0.1).
-    """
+        Ts: sample time in seconds (paper: 0.1)."""
 
     L: float = 0.306
     Ts: float = 0.1

@@ -109,8 +109,7 @@ class Scenario:
         noise_std: Gaussian pose-measurement noise, std per component.
         v_max: wheel-speed saturation (m/s), null = none.
         disturbance, mismatch, dynamics: see their classes.
-        seed: seed of the noise and random disturbance draws.
-    """
+        seed: seed of the noise and random disturbance draws."""
 
     periods: float = 1.0
     q0_offset: Sequence[float] = (0.0, 0.0, 0.0)

@@ -6,12 +6,13 @@ and the Gymnasium environment only ever talk to this interface.
 from __future__ import annotations
 
 import abc
+import collections
 import time
 
 import torch
 
 from .control import FRAMES, NeuralPolicy, model_loss
-from .checks import number
+from .checks import is_int, number
 from .robot import wrap_angle
 from .trajectories import Reference
 
@@ -63,20 +64,25 @@ class NeuralTracker(TrackingController):
             q(k+1), sent back through the predictor's Jacobian d q_m / d u (so errors it does
             not model, a mismatch or a disturbance, are still corrected); ``model``: eq. 32
             as in training, q_r(k+1) - q_m(k+1), which a frozen nominal model cannot see past.
+        adapt_delay: samples d before a command first moves the robot (0 for the kinematic
+            plant; 1 behind a velocity loop, whose wheel speeds lag the command): the
+            error measured at k+1 is credited to the command of step k - d.
     """
 
     def __init__(self, controller, predictor=None, adapt: bool = False, adapt_lr: float = 0.01,
                  adapt_optimizer: str = "sgd", frame: str = "exact", name: str | None = None,
-                 adapt_error: str = "measured"):
+                 adapt_error: str = "measured", adapt_delay: int = 0):
         for key, v, known in (("adapt_optimizer", adapt_optimizer, ("sgd", "adam")), ("frame", frame, FRAMES),
                               ("adapt_error", adapt_error, ("measured", "model"))):
             if v not in known:
                 raise ValueError(f"controller.{key} must be one of {known}, got {v!r}")
+        if not is_int(adapt_delay, 0):
+            raise ValueError(f"controller.adapt_delay must be an integer >= 0, got {adapt_delay!r}")
         if adapt and predictor is None:
             raise ValueError("controller.adapt=true needs the predictor")
         self.controller, self.predictor, self.adapt, self.adapt_error = controller, predictor, bool(adapt), adapt_error
         self.adapt_lr = number("controller.adapt_lr", adapt_lr, 0, strict=True)
-        self.adapt_optimizer, self.frame = adapt_optimizer, frame
+        self.adapt_optimizer, self.frame, self.adapt_delay = adapt_optimizer, frame, int(adapt_delay)
         self.name = name or ("neural_adaptive" if adapt else "neural")
         self._initial = {k: v.clone() for k, v in controller.state_dict().items()}
         if predictor is not None:
@@ -91,6 +97,7 @@ class NeuralTracker(TrackingController):
         if self.adapt:
             opt = torch.optim.Adam if self.adapt_optimizer == "adam" else torch.optim.SGD
             self.opt = opt(self.controller.parameters(), lr=self.adapt_lr)
+            self.seen = collections.deque(maxlen=self.adapt_delay + 1)  # (k, q(k), u(k-1), state) of recent steps
 
     @property
     def u_prev(self) -> torch.Tensor:
@@ -112,11 +119,14 @@ class NeuralTracker(TrackingController):
             return
         t = time.perf_counter()
         qe = self.policy.q_ref = ref.q_ext
-        q_k, u_prev, state = self.policy.last
-        # the step again, with autograd, through the frozen predictor from the state it saw
-        q_m, _ = self.predictor.step(self.policy.command(k, q_k, u_prev), q_k, state)
+        self.seen.append((k, *self.policy.last))
+        if len(self.seen) <= self.adapt_delay:  # no command has reached the robot yet
+            return
+        j, q_k, u_prev, state = self.seen[0]
+        # step j again, with autograd, through the frozen predictor from the state it saw
+        q_m, _ = self.predictor.step(self.policy.command(j, q_k, u_prev), q_k, state)
         if self.adapt_error == "model":
-            loss = model_loss(qe[k + 1], q_m, self.frame).sum()
+            loss = model_loss(qe[j + 1], q_m, self.frame).sum()
         else:
             # surrogate whose gradient in u is -J^T e with e the measured world-frame error
             e = qe[k + 1] - q_next

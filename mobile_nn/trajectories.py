@@ -59,8 +59,7 @@ class Reference:
             look ahead at the last steps.
         v: (N+1+lookahead-1,) linear reference speed of each chord (m/s).
         omega: same, angular reference speed (rad/s).
-        Ts: sample time.
-    """
+        Ts: sample time."""
 
     t: torch.Tensor
     q_ext: torch.Tensor
@@ -156,8 +155,7 @@ class Lemniscate(Trajectory):
     """Eq. 50-51: x = cx + ax sin(2 pi t / T), y = cy + ay sin(4 pi t / T).
 
     Defaults are the paper's: T = 10 s, ax = 0.75, ay = 1, centre (0.75, 0), and the
-    start pose q(0) = [0.75, -0.1, pi/2].
-    """
+    start pose q(0) = [0.75, -0.1, pi/2]."""
 
     period: float = 10.0
     amplitude_x: float = 0.75

@@ -59,6 +59,8 @@ ROWS = [
     ("train", "controller.epochs=abc", "controller.epochs", False),
     ("train", "identification.parallel.lr=0", "identification.parallel.lr", False),
     ("train", "identification.parallel.lr=-1", "identification.parallel.lr", False),
+    ("train", "identification.parallel.error_units=metres", "identification.parallel.error_units", False),
+    ("train", "+controller.error_units=physical", "controller.error_units", False),
     ("train", "controller.lr=0", "controller.lr", False),
     ("train", "controller.lr=-1", "controller.lr", False),
     ("train", "controller.lr=nan", "controller.lr", False),
@@ -173,6 +175,8 @@ ROWS = [
     ("evaluate", "robot.Ts=inf", "robot.Ts", False),
     ("evaluate", "controller.adapt_lr=-1", "controller.adapt_lr", False),
     ("evaluate", "controller.adapt_error=foo", "controller.adapt_error", False),
+    ("evaluate", "controller.adapt_delay=-1", "controller.adapt_delay", False),
+    ("train", "controller.adapt_delay=1.5", "controller.adapt_delay", False),
     ("evaluate", "dtype=float16", "dtype", False),
 ]
 IDS = [f"{s}:{o}" for s, o, _, _ in ROWS]

@@ -1,6 +1,7 @@
 """Evaluation: scripts/evaluate.py, scenarios, trajectories, replayable rollouts, adaptation."""
 from __future__ import annotations
 
+import copy
 import json
 import math
 import subprocess
@@ -15,7 +16,7 @@ from _util import REPO, train_env
 from mobile_nn.app import evaluate_main, load_run_models
 from mobile_nn.errors import ConfigError
 from mobile_nn.evaluation import episode_metrics, evaluate
-from mobile_nn.robot import Unicycle
+from mobile_nn.robot import Unicycle, wrap_angle
 from mobile_nn.scenarios import Scenario
 from mobile_nn.tracking import NeuralTracker
 from mobile_nn.trajectories import get, names
@@ -112,6 +113,39 @@ def test_adaptation_changes_weights_and_resets(models):
     np.testing.assert_array_equal(ep1.q, ep2.q)  # each run restarts from the trained weights
     with pytest.raises(ValueError):
         NeuralTracker(ctrl, None, adapt=True)
+
+
+def test_delayed_adaptation_credits_the_error_to_the_command_that_caused_it(models):
+    """adapt_delay=1: nothing is learned from the first step (its command has not moved the
+    robot yet); then the error measured at k+1 updates the weights through the command of
+    step k - 1, from the pose and predictor state that step saw."""
+    pred, ctrl = models
+    ctrl = copy.deepcopy(ctrl)
+    ref, plant = get("lemniscate").reference(10, 0.1), Unicycle()
+    q0 = torch.tensor(get("lemniscate").start_pose(), dtype=torch.float64)
+    tr = NeuralTracker(ctrl, pred, adapt=True, adapt_lr=0.05, adapt_optimizer="sgd", adapt_delay=1)
+    tr.reset(q0, ref)
+    w0 = {k: v.detach().clone() for k, v in ctrl.named_parameters()}
+    u0 = tr.act(0, q0, ref)
+    q1 = plant.step(q0, u0)
+    tr.observe(0, q0, u0, q1, ref)
+    assert all(torch.equal(v, w0[k]) for k, v in ctrl.named_parameters())
+    u1 = tr.act(1, q1, ref)
+    q2 = plant.step(q1, u1)
+    # expected: one SGD step on -(e(2) . q_m(1)), q_m(1) the prediction from step 0's command
+    before = copy.deepcopy(ctrl)
+    u = before(before.features(q0, ref.q_ext[1], ref.q_ext[2], torch.zeros(2, dtype=torch.float64)))
+    q_m, _ = pred.step(u, q0, pred.initial_state(()))
+    e = ref.q_ext[2] - q2
+    e = torch.cat((e[:2], wrap_angle(e[2:])))
+    grads = torch.autograd.grad(-(e * q_m).sum(), list(before.parameters()))
+    tr.observe(1, q1, u1, q2, ref)
+    for (k, v), g in zip(ctrl.named_parameters(), grads):
+        torch.testing.assert_close(v.detach(), w0[k] - 0.05 * g, rtol=1e-12, atol=1e-14)
+    assert any(not torch.equal(v, w0[k]) for k, v in ctrl.named_parameters())
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="adapt_delay"):
+            NeuralTracker(ctrl, pred, adapt=True, adapt_delay=bad)
 
 
 def test_evaluate_script_outputs(smoke_run, tmp_path):

@@ -34,3 +34,4 @@ adapt: false
 adapt_lr: 0.001
 adapt_optimizer: adam      # adam | sgd (the paper's rule)
 adapt_error: measured      # measured (real error, predictor Jacobian) | model (eq. 32)
+adapt_delay: 0             # samples before a command moves the robot (1 behind a velocity loop)

@@ -46,8 +46,7 @@ class ModifiedElman(Predictor):
         context_gain_max: cap on beta / (1 - alpha), the steady-state gain from hidden to
             context units; None leaves the paper's free draw (gains of ~100 occur).
         init_scale: weights start ~ U(-init_scale, init_scale).
-        generator: the RNG for weights and alpha/beta.
-    """
+        generator: the RNG for weights and alpha/beta."""
 
     def __init__(self, scaling: Scaling, hidden: int = 6, activation: str = "bipolar",
                  target: str = "increment", features: str = "pose",
