@@ -121,8 +121,7 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
     Each stage writes crash-safe checkpoints under ``out_dir/checkpoints``; ``resume=True``
     loads finished stages and continues an interrupted one. Returns the metrics (also in
     ``out_dir/metrics.json``, ``status`` ok, diverged or error); a population's are member
-    0's plus ``population.*`` (see :func:`write_population`).
-    """
+    0's plus ``population.*`` (see :func:`write_population`)."""
     out = Path(out_dir)
     t_start = time.perf_counter()
     torch.set_num_threads(cfg.threads)
@@ -259,13 +258,20 @@ def best_controllers(ms: list[Member], preds: Members, robot: Unicycle, cfg: Run
     """Multi-start controller training: each member's ``controller.restarts`` initial controllers
     train ``controller.restart_epochs`` epochs through its frozen predictor, and it keeps the one
     tracking best (from some draws the least-squares steps settle slowly or in a chattering
-    minimum). Candidate j of all members is one batch; adds ``controller.restart_choice``/``_mse``."""
-    cc = cfg.controller
-    settings = dataclasses.replace(cc.stage, epochs=cc.restart_epochs, keep_best=True, stop_at_mse=None)
-    trained = [Members([m.controllers[j] for m in ms], preds.stacked) for j in range(cc.restarts)]
-    mse = torch.tensor([fit_controllers(c, preds, robot, ms, cfg, settings, stage=f"restart{j}").best_mse
-                        for j, c in enumerate(trained)], dtype=torch.float64).T.nan_to_num(nan=math.inf)
-    pick = mse.argmin(-1).tolist()  # (members,) from (members, restarts)
+    minimum). Candidate j of all members is one batch; adds ``controller.restart_choice``/``_mse``.
+    With ``stop_at_mse`` a member keeps its first candidate at the target, and the search ends
+    once every member has one (a single run stops where its population member would)."""
+    cc, stop = cfg.controller, cfg.controller.stage.stop_at_mse
+    settings = dataclasses.replace(cc.stage, epochs=cc.restart_epochs, keep_best=True)
+    trained, rows = [], []
+    for j in range(cc.restarts):
+        trained.append(Members([m.controllers[j] for m in ms], preds.stacked))
+        rows.append(fit_controllers(trained[j], preds, robot, ms, cfg, settings, stage=f"restart{j}").best_mse)
+        if stop is not None and all(any(r[i] <= stop for r in rows) for i in range(len(ms))):
+            break
+    mse = torch.tensor(rows, dtype=torch.float64).T.nan_to_num(nan=math.inf)  # (members, candidates)
+    at = mse <= (stop if stop is not None else -math.inf)
+    pick = torch.where(at.any(-1), at.int().argmax(-1), mse.argmin(-1)).tolist()
     for row, j, v in zip(per_seed, pick, mse.min(-1).values.tolist()):
         row.update({"controller.restart_choice": j, "controller.restart_mse": v})
     return [trained[j].member(i) for i, j in enumerate(pick)]

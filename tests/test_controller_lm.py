@@ -143,6 +143,28 @@ def test_restarts_keep_the_candidate_that_tracks_best():
         assert torch.allclose(chosen.state_dict()[k], v, rtol=1e-6, atol=1e-9), k
 
 
+def test_restarts_end_at_the_first_candidate_at_stop_at_mse():
+    """With stop_at_mse the spoiled first draw is passed over, the first candidate at the
+    target is kept, and the candidates after it are never trained."""
+    parts, rc = _restart_setup("controller.restarts=3", "controller.restart_epochs=2")
+    m = build_member(parts, rc, 0)
+    with torch.no_grad():
+        m.controllers[0].Wb.fill_(-40.0)
+    starts = copy.deepcopy(m.controllers)
+    stage = dataclasses.replace(rc.controller.stage, epochs=2, keep_best=True, stop_at_mse=None)
+    alone = [fit_controllers(Members([copy.deepcopy(c)]), Members([m.predictors[0]]), parts.robot, [m], rc,
+                             stage).best_mse[0] for c in starts]
+    stop = 1.001 * max(alone[1:])
+    assert alone[0] > stop  # only the spoiled draw misses the target
+    rc = dataclasses.replace(rc, controller=dataclasses.replace(
+        rc.controller, stage=dataclasses.replace(rc.controller.stage, stop_at_mse=stop)))
+    rows = [{}]
+    best_controllers([m], Members([m.predictors[0]]), parts.robot, rc, rows)
+    assert rows[0]["controller.restart_choice"] == 1 and rows[0]["controller.restart_mse"] <= stop
+    for k, v in starts[2].state_dict().items():  # never trained
+        assert torch.equal(m.controllers[2].state_dict()[k], v), k
+
+
 def test_one_restart_is_the_run_without_restarts():
     parts, rc = _restart_setup("controller.restarts=1")
     parts4, rc4 = _restart_setup("controller.restarts=4")
