@@ -2,8 +2,7 @@
 
 A PyTorch reimplementation of "Neural Controller for Nonholonomic Mobile Robot System
 Based on Position and Orientation Predictor": a modified Elman predictor identified
-offline, and an MLP controller trained online through it.
-"""
+offline, and an MLP controller trained online through it."""
 __version__ = "0.1.0"
 
 

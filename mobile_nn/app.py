@@ -1,8 +1,7 @@
 """Glue between a composed config and the library: validation, building, error reporting.
 
 The only module that touches OmegaConf/Hydra objects: it validates a composed config once,
-then hands the library typed objects (:class:`~mobile_nn.config.RunConfig`, built parts).
-"""
+then hands the library typed objects (:class:`~mobile_nn.config.RunConfig`, built parts)."""
 from __future__ import annotations
 
 import dataclasses

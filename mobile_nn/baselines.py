@@ -6,8 +6,7 @@
   kinematics of :class:`~mobile_nn.robot.Unicycle`, wheel-speed bounds honoured.
 
 Neither needs training. ``benchmarks/baselines_report.py`` runs both on the paper's
-lemniscate and prints the numbers quoted in the docs (Baselines and comparison).
-"""
+lemniscate and prints the numbers quoted in the docs (Baselines and comparison)."""
 from __future__ import annotations
 
 import math

@@ -41,8 +41,7 @@ def compare(controllers: dict[str, Callable[[int, Case], TrackingController]], c
     ``controllers`` maps a name to ``factory(seed, case) -> TrackingController`` (a neural
     controller trained with that seed; a classical one, told the case's actuator limit).
     Each case's scenario gets ``seed`` as its noise seed. Returns (rows, episodes) where
-    rows are per-run metric dicts and episodes[(controller, case)] is the seed-0 episode.
-    """
+    rows are per-run metric dicts and episodes[(controller, case)] is the seed-0 episode."""
     runs, episodes = [], {}
     for case in cases:
         for name, factory in controllers.items():

@@ -1,6 +1,5 @@
 """Typed settings of a training run: what the library below the config edge sees
-(:mod:`mobile_nn.app` validates the composed config once and builds these).
-"""
+(:mod:`mobile_nn.app` validates the composed config once and builds these)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -29,8 +28,7 @@ class ControllerTraining:
         train_robots: robots per training rollout; the first starts at q(0).
         start_noise: std of the other robots' start-pose offsets (m, m, rad).
         restarts, restart_epochs: initial controllers tried per member (1: the run's own
-            draw only); the epochs they train for before the best is kept.
-    """
+            draw only); the epochs they train for before the best is kept."""
 
     stage: StageConfig = field(default_factory=StageConfig)
     frame: str = "exact"
@@ -59,8 +57,7 @@ class RunConfig:
             only); the series-parallel epochs they get before the best is kept.
         series_parallel, parallel: the identification stages.
         controller: the controller's training.
-        hparams: the flat hyperparameters recorded in TensorBoard.
-    """
+        hparams: the flat hyperparameters recorded in TensorBoard."""
 
     seed: int = 0
     population: int = 1

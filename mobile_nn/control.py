@@ -7,8 +7,7 @@ d q_m / d u of eq. 38-41. The control is then applied to the real robot.
 
 :func:`closed_loop` is the one closed loop: training rollouts (:func:`rollout`),
 evaluation, populations and the benchmarks all run it, and :class:`NeuralPolicy` is the one
-way the neural controller is driven in it (the step API included).
-"""
+way the neural controller is driven in it (the step API included)."""
 from __future__ import annotations
 
 import math

@@ -5,8 +5,7 @@ Parallel: the model's own previous output is fed back (a free run). Both minimis
 with gradients truncated at the recurrent state (and the fed-back pose), as eq. 15-26 do:
 the states are recorded in a no-gradient pass and then treated as inputs. The trainer is
 written for one model; :func:`mobile_nn.members.call` runs it for every member of a
-population (``vmap`` over stacked weights).
-"""
+population (``vmap`` over stacked weights)."""
 from __future__ import annotations
 
 import math

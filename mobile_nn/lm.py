@@ -7,8 +7,7 @@ written once, on autograd: the Jacobian of the residuals comes from
 pure function of one member's parameters; a population runs it under ``vmap``, so every
 member gets its own damping, its own accept/reject and its own solve, in one batched call.
 It is the classic trainer of small networks in system identification (MATLAB's
-``trainlm``, Nørgaard's NNSYSID).
-"""
+``trainlm``, Nørgaard's NNSYSID)."""
 from __future__ import annotations
 
 import math

@@ -36,8 +36,7 @@ class Members:
     Args:
         models: the members, built with their own seeds. With ``stacked`` False there must
             be exactly one, and its own parameters are trained in place.
-        stacked: stack the members' tensors on a leading dimension (a population).
-    """
+        stacked: stack the members' tensors on a leading dimension (a population)."""
 
     def __init__(self, models: Sequence[nn.Module], stacked: bool | None = None):
         models = list(models)

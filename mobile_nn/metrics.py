@@ -18,8 +18,7 @@ def tracking_metrics(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
     mse: mean of (x_r-x)^2 + (y_r-y)^2 + wrap(theta_r-theta)^2; position_rmse: sqrt of the
     mean squared distance; max_position_error; heading_rmse; control_effort: mean of
     VR^2 + VL^2; control_smoothness: mean of |u(k) - u(k-1)|^2 over k = 1..N-1. With
-    ``period_steps``, the same mse and position RMSE per period and for the last one.
-    """
+    ``period_steps``, the same mse and position RMSE per period and for the last one."""
     e = q_ref[1:] - q[1:]
     ex, ey, eth = e[:, 0], e[:, 1], wrap_angle(e[:, 2])
     d2 = ex ** 2 + ey ** 2

@@ -41,8 +41,7 @@ class StageConfig:
             (each component over its largest one-step increment, so x, y and theta weigh
             alike) or ``physical`` (m and rad, the units the reported MSEs are in).
         stop_at_mse: controller stage only: stop early at the first epoch whose monitored
-            closed-loop tracking MSE is <= this (None: run every epoch).
-    """
+            closed-loop tracking MSE is <= this (None: run every epoch)."""
 
     epochs: int = 100
     lr: float = 0.01

@@ -7,8 +7,7 @@ online through the frozen predictor (the :class:`~mobile_nn.tracking.NeuralTrack
 :func:`export` writes the fused controller ``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)``
 and the predictor's step for use without this package, as ``torch.export`` programs
 (:func:`export_pt2`, the default) or ONNX (:func:`export_onnx`); ``scripts/export.py`` is
-its command line.
-"""
+its command line."""
 from __future__ import annotations
 
 import copy
@@ -105,8 +104,7 @@ def build_trajectory(spec) -> Trajectory:
 
     A config section (a run's ``trajectory``) names a class of the registry
     (:mod:`mobile_nn.trajectories`; nothing else is imported) by its path in ``_target_``
-    or by its registry name in ``name``; the other keys are its parameters.
-    """
+    or by its registry name in ``name``; the other keys are its parameters."""
     if isinstance(spec, Trajectory):
         return spec
     if isinstance(spec, str):
@@ -144,8 +142,7 @@ class Policy:
             trajectory is sampled as far ahead as ``t`` asks; a Reference ends where it ends.
         L: wheel base in metres (informational; kept for exports and simulation).
         adapt, adapt_lr, adapt_optimizer, frame, adapt_error, adapt_delay: online adaptation, as in
-            :class:`~mobile_nn.tracking.NeuralTracker` (``adapt_error=None``: its default).
-    """
+            :class:`~mobile_nn.tracking.NeuralTracker` (``adapt_error=None``: its default)."""
 
     def __init__(self, controller: Controller, predictor: Predictor | None = None, *, Ts: float,
                  trajectory=None, L: float = 0.306, adapt: bool = False, adapt_lr: float = 0.01,
@@ -295,8 +292,7 @@ def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None
             a registry name, a config mapping, or a fixed Reference.
     Raises:
         CheckpointError: missing run directory, files, or checkpoints that do not fit.
-        ValueError: bad arguments, or a trajectory that cannot be rebuilt.
-    """
+        ValueError: bad arguments, or a trajectory that cannot be rebuilt."""
     run_dir = Path(run_dir)
     controller, predictor, cfg = load_models(run_dir, need_predictor=bool(adapt))
     robot = _robot_from_config(cfg, run_dir)
@@ -449,8 +445,7 @@ def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = Non
         metadata = json.loads(extra["mobile_nn.json"])  # "predictor_file": the step's file
 
     Returns:
-        The files written (after checking that they load and agree with PyTorch).
-    """
+        The files written (after checking that they load and agree with PyTorch)."""
     def build(module, args, _ins, _outs, md):
         buf = io.BytesIO()
         with torch.no_grad(), warnings.catch_warnings():
@@ -497,8 +492,7 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
     beside it the predictor step (inputs u, q_in, hco, h; outputs q_next, hco_next, h_next), if
     the run has one and ``predictor`` is true. The batch axis is dynamic; export metadata is in
     each model's ``metadata_props["mobile_nn"]`` (JSON). With onnxruntime installed the files
-    are run and compared with PyTorch before they are written.
-    """
+    are run and compared with PyTorch before they are written."""
     try:
         import onnx
         import onnxscript  # noqa: F401  (the dynamo exporter's translation library)

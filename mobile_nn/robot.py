@@ -2,8 +2,7 @@
 
 Poses are ``q = (x, y, theta)`` in the last dimension and wheel speeds are
 ``u = (V_R, V_L)``; every function broadcasts over leading dimensions, so a batch of
-robots (or a population of seeds) is just a shape.
-"""
+robots (or a population of seeds) is just a shape."""
 from __future__ import annotations
 
 import math

@@ -3,8 +3,7 @@
 Networks see wheel speeds, poses and pose increments in roughly [-1, 1]. The scalings
 come from the excitation's design (its wheel-speed range and pose box), not from the
 data, so that a predictor and the controller trained through it agree on units, and a
-saved checkpoint carries everything needed to use it.
-"""
+saved checkpoint carries everything needed to use it."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -23,8 +22,7 @@ class Scaling:
         u_centre, u_scale: wheel speeds (m/s), same for both wheels.
         q_centre, q_scale: pose (x, y, theta); x and y share one scale so that rotations
             commute with the scaling.
-        d_scale: largest |pose increment| in one sample, the unit of increment outputs.
-    """
+        d_scale: largest |pose increment| in one sample, the unit of increment outputs."""
 
     u_centre: float
     u_scale: float

@@ -8,8 +8,7 @@ Order at every sample k (documented in docs/evaluation.md):
   wheel scale    V_R * (1 + mismatch.right_wheel), V_L * (1 + mismatch.left_wheel)
   dynamics       optional velocity loop (mass, inertia) -> the wheel speeds actually reached
   plant          Euler step of eq. 4 with the true axle length L * (1 + mismatch.L)
-The rollout keeps the applied wheel speeds and the true L, so replaying eq. 4 reproduces q.
-"""
+The rollout keeps the applied wheel speeds and the true L, so replaying eq. 4 reproduces q."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -77,8 +76,7 @@ class Dynamics:
     ``first_order``: F = kp_v (v_cmd - v), tau = kp_w (w_cmd - w), i.e. time constants
     mass / kp_v and inertia / kp_w. ``pd`` adds kd terms on the speed-error rate.
     Integrated with ``substeps`` Euler steps per sample; the pose moves with the wheel
-    speeds reached at the start of each sample (so the rollout stays eq. 4-replayable).
-    """
+    speeds reached at the start of each sample (so the rollout stays eq. 4-replayable)."""
 
     kind: str = "none"
     mass: float = 9.0

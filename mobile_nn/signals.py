@@ -4,8 +4,7 @@ Each wheel gets a random-amplitude PRBS (levels drawn uniformly, each held for a
 number of samples) with a small, faster PRBS superimposed. Unbounded, such a signal spins
 the robot through tens of radians, far from anything the controller will see; with
 ``box`` set, realisations are drawn in batches and only those whose whole pose trajectory
-stays inside the box are kept (rejection sampling, vectorised).
-"""
+stays inside the box are kept (rejection sampling, vectorised)."""
 from __future__ import annotations
 
 import math
@@ -72,8 +71,7 @@ class HybridPRBS:
         box: ``[[x_lo, y_lo, th_lo], [x_hi, y_hi, th_hi]]`` the excited poses must stay
             in, or None for an unbounded PRBS.
         batch: realisations simulated per rejection round.
-        max_trials: give up (with a clear error) after this many realisations.
-    """
+        max_trials: give up (with a clear error) after this many realisations."""
 
     n_patterns: int = 125
     n_sequences: int = 1

@@ -7,8 +7,7 @@ job, and the end-of-sweep summary.
   leaves a record (``status``, ``error``, ``objective: Infinity``).
 * :class:`SweepSummary`: a Hydra callback listing every job, best first, in the sweep
   dir's ``summary.json`` and ``summary.md``; ``hydra/callbacks=summary`` enables it
-  (``hparams_search=optuna`` does by itself).
-"""
+  (``hparams_search=optuna`` does by itself)."""
 from __future__ import annotations
 
 import json
@@ -56,8 +55,7 @@ def record_failure(out_dir: str | Path, status: str, message: str, since: tuple 
                    traceback: str | None = None) -> Path:
     """Write ``out_dir/metrics.json`` for a job that failed with ``status``
     (``config_error``, ``diverged`` or ``error``): added to the metrics the pipeline wrote
-    during this job (its stamp differs from ``since``), else replacing a stale file.
-    """
+    during this job (its stamp differs from ``since``), else replacing a stale file."""
     path = Path(out_dir) / "metrics.json"
     rec: dict = {}
     if path.is_file() and file_stamp(path) != since:

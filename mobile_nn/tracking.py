@@ -1,8 +1,7 @@
 """One small interface for every tracking controller (neural or classical): reset at the
 start of a run, then asked once per sample for the wheel speeds given the measured pose,
 it may learn from what it observes afterwards (online adaptation). Evaluation, comparison
-and the Gymnasium environment only ever talk to this interface.
-"""
+and the Gymnasium environment only ever talk to this interface."""
 from __future__ import annotations
 
 import abc
@@ -66,8 +65,7 @@ class NeuralTracker(TrackingController):
             as in training, q_r(k+1) - q_m(k+1), which a frozen nominal model cannot see past.
         adapt_delay: samples d before a command first moves the robot (0 for the kinematic
             plant; 1 behind a velocity loop, whose wheel speeds lag the command): the
-            error measured at k+1 is credited to the command of step k - d.
-    """
+            error measured at k+1 is credited to the command of step k - d."""
 
     def __init__(self, controller, predictor=None, adapt: bool = False, adapt_lr: float = 0.01,
                  adapt_optimizer: str = "sgd", frame: str = "exact", name: str | None = None,

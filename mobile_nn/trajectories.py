@@ -3,8 +3,7 @@
 A trajectory is a smooth planar curve ``p(t)``; the reference pose at sample k is
 ``(x_r, y_r, theta_r)`` with theta_r the heading of the chord between successive
 samples (eq. 52), unwrapped. Every trajectory registers itself under a name so that a
-config (or a user) can ask for it by that name.
-"""
+config (or a user) can ask for it by that name."""
 from __future__ import annotations
 
 import math
@@ -87,8 +86,7 @@ class Trajectory:
         q0: default start pose of the robot ``[x, y, theta]``.
         difference: ``forward`` uses theta_r(k) = atan2 of q_r(k+1) - q_r(k), which makes
             exact tracking reachable for the Euler plant; ``backward`` is eq. 52 as
-            printed (q_r(k) - q_r(k-1)), which lags by one sample.
-    """
+            printed (q_r(k) - q_r(k-1)), which lags by one sample."""
 
     period: float = 10.0
     q0: Sequence[float] | None = None
@@ -364,8 +362,7 @@ class Mixed(Trajectory):
         period_range: [lo, hi] seconds; each drawn trajectory's period is scaled into it.
         scale_range: [lo, hi] size factor applied to each kind's default size.
         start_noise: std of the start-pose offset (m, m, rad) for members 1..n-1.
-        seed: the draw's own seed (offset by the run's seed).
-    """
+        seed: the draw's own seed (offset by the run's seed)."""
 
     kinds: Sequence[str] = ("lemniscate", "circle", "figure8", "sinusoid", "line", "rounded_square")
     n: int = 16

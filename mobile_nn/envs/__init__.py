@@ -11,8 +11,7 @@ Importing this package registers ``mobile_nn/UnicycleTracking-v0``::
 The arguments are :class:`UnicycleTrackingEnv`'s; ``gymnasium.make_vec(..., num_envs=N)``
 builds the torch-batched :class:`UnicycleTrackingVecEnv`. The registered ``max_episode_steps`` is
 :data:`DEFAULT_STEPS`, the episode of the defaults (one lemniscate period); a longer episode
-needs ``max_episode_steps=env.unwrapped.n_steps`` (or -1) passed to ``make``.
-"""
+needs ``max_episode_steps=env.unwrapped.n_steps`` (or -1) passed to ``make``."""
 try:
     import gymnasium  # noqa: F401
 except ImportError:  # pragma: no cover - depends on the installed extras

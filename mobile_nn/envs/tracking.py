@@ -15,8 +15,7 @@ is the error to the *next* reference pose in the measured robot frame (etheta wr
 (v_r, omega_r) the reference's speeds over the chord q_r(k) -> q_r(k+1); the reward uses
 the TRUE pose. An episode lasts ``scenario.periods`` periods and ends by truncation (it
 never terminates). ``reset(seed=...)`` seeds the start-pose noise, the measurement noise
-and the random disturbance (``scenario.seed`` is not used): equal seeds, equal episodes.
-"""
+and the random disturbance (``scenario.seed`` is not used): equal seeds, equal episodes."""
 from __future__ import annotations
 
 import dataclasses
@@ -404,8 +403,7 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
     returns reward 0; its ``command``/``applied`` rows are NaN. ``max_episode_steps`` (what
     ``gymnasium.make_vec`` passes from the registered spec; None or -1: no limit) truncates
     longer episodes, as ``gymnasium.make``'s TimeLimit does for the single env. ``render()``
-    draws all robots in one frame.
-    """
+    draws all robots in one frame."""
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
 

@@ -52,8 +52,7 @@ class Predictor(nn.Module, abc.ABC):
     previous output in the parallel one. All tensors broadcast over leading dimensions, so
     calling :meth:`step` with a time axis and the states recorded before each step
     evaluates a whole sequence in one go (the truncated gradient the paper's eq. 15-26
-    use, which treats the recurrent state as an input).
-    """
+    use, which treats the recurrent state as an input)."""
 
     scaling: Scaling
 
@@ -80,8 +79,7 @@ class Predictor(nn.Module, abc.ABC):
             parallel: feed the model's own output back as the pose input.
         Returns:
             predictions (..., T, 3), and the per-step (pose input, state-before-step) stacked
-            over time as ``[q_in (..., T, 3), *state tensors (..., T, ...)]``.
-        """
+            over time as ``[q_in (..., T, 3), *state tensors (..., T, ...)]``."""
         T = u.shape[-2]
         state = self.initial_state(u.shape[:-2])
         q_in = q0 if parallel else q[..., 0, :]

@@ -17,8 +17,7 @@ class GRUPredictor(Predictor):
 
     Args:
         scaling: unit conversions. hidden: GRU units. features: ``pose`` or ``trig``.
-        init_scale: weights start ~ U(-init_scale, init_scale). generator: RNG.
-    """
+        init_scale: weights start ~ U(-init_scale, init_scale). generator: RNG."""
 
     def __init__(self, scaling: Scaling, hidden: int = 6, features: str = "pose", init_scale: float = 0.5,
                  generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64, name: str = "gru"):

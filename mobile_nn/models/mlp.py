@@ -53,8 +53,7 @@ class MLPController(Controller):
         init_scale: weights start ~ U(-init_scale, init_scale).
         generator: RNG for the initial weights.
         v_max: actuator bound (m/s): each wheel speed passes through v_max tanh(. / v_max),
-            so it holds by construction and training runs through it; None: unbounded.
-    """
+            so it holds by construction and training runs through it; None: unbounded."""
 
     def __init__(self, scaling: Scaling, hidden: int = 11, inputs: str = "error",
                  activation: str = "bipolar", init_scale: float = 0.5,

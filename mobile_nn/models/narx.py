@@ -16,8 +16,7 @@ class NARXPredictor(Predictor):
 
     Args:
         scaling: unit conversions. hidden: hidden units. features: ``pose`` or ``trig``.
-        activation: hidden activation. init_scale, generator: initial weights.
-    """
+        activation: hidden activation. init_scale, generator: initial weights."""
 
     def __init__(self, scaling: Scaling, hidden: int = 6, features: str = "pose", activation: str = "bipolar",
                  init_scale: float = 0.5, generator: torch.Generator | None = None,
