@@ -7,7 +7,8 @@ defaults:
   - override /trajectory: mixed
 controller:
   epochs: 120
+  horizon: 8   # an 8-step lookahead: rounded square 1.8 mm and offset starts 3.6 mm, against 2.1 and 4.8 mm at 5 steps
   # one start: the restarts pick by the first training robot's tracking, the lemniscate's,
-  # and on mixed references that pick (4 starts, 3 epochs each) was worse on the other shapes (circle 3.7 mm and
-  # rounded square 4.8 mm, against 1.6 and 2.1 mm from the run's own draw)
+  # and on mixed references that pick (4 starts, 3 epochs each, 5-step loss) was worse on the
+  # other shapes (circle 3.7 mm and rounded square 4.8 mm, against 1.6 and 2.1 mm from the run's own draw)
   restarts: 1
