@@ -1,11 +1,9 @@
 """TensorBoard helpers: prefixed scalars, figures, and hparams in the run's own log dir."""
 from __future__ import annotations
 
-import io
 import math
+import struct
 from pathlib import Path
-
-import matplotlib.pyplot as plt
 
 __all__ = ["Logger", "flat_hparams"]
 
@@ -36,9 +34,14 @@ class Logger:
             self.writer.add_scalar(tag, value, step)
 
     def png(self, tag: str, png: bytes) -> None:
-        """A figure already rendered to PNG (as saved beside the run): not drawn twice."""
+        """A figure already rendered to PNG (as saved beside the run), stored as those very
+        bytes: not drawn, decoded or encoded again."""
         if self.writer is not None:
-            self.writer.add_image(tag, plt.imread(io.BytesIO(png), format="png"), dataformats="HWC")
+            from tensorboard.compat.proto.summary_pb2 import Summary
+
+            width, height = struct.unpack(">II", png[16:24])  # the IHDR chunk that opens every PNG
+            image = Summary.Image(height=height, width=width, colorspace=4, encoded_image_string=png)
+            self.writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]))
 
     def hparams(self, hp: dict, metrics: dict) -> None:
         """Write the HParams summaries into this writer's own directory (not a sub-run,

@@ -145,12 +145,17 @@ def test_tensorboard_events(smoke_run):
 
     files = sorted((smoke_run / "tb").glob("events.out.tfevents.*"))
     assert files, list((smoke_run / "tb").iterdir())
-    tags, hparams = set(), {}
+    tags, hparams, images = set(), {}, {}
     for f in files:
         acc = ea.EventAccumulator(str(f), size_guidance={ea.SCALARS: 0, ea.TENSORS: 0, ea.IMAGES: 1})
         acc.Reload()
         tags |= set(acc.Tags()["scalars"])
         hparams.update(acc.PluginTagToContent("hparams"))
+        images.update({t: acc.Images(t)[-1] for t in acc.Tags()["images"]})
+    # each figure is in TensorBoard as the very PNG saved beside the run
+    for name in ("fig07_mse", "fig09_tracking"):
+        png = (smoke_run / "figures" / f"{name}.png").read_bytes()
+        assert images[f"figures/{name}"].encoded_image_string == png, name
     for prefix in ("predictor/", "controller/", "tracking/"):
         assert any(t.startswith(prefix) for t in tags), (prefix, sorted(tags))
     for t in ("predictor/series_parallel_mse", "controller/tracking_mse", "tracking/mse"):
