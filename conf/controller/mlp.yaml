@@ -31,7 +31,7 @@ train_robots: 8            # robots per training rollout; the first starts at q(
 start_noise: [0.1, 0.1, 0.3]  # std of the other robots' start-pose offsets (m, m, rad)
 # evaluation (scripts/evaluate.py): keep learning online through the frozen predictor
 adapt: false
-adapt_lr: 0.001
+adapt_lr: 0.0003           # Adam; 0.001 tracked the nominal lemniscate 3x worse than fixed weights (8.0 mm vs 2.4)
 adapt_optimizer: adam      # adam | sgd (the paper's rule)
 adapt_error: measured      # measured (real error, predictor Jacobian) | model (eq. 32)
 adapt_delay: 0             # samples before a command moves the robot (1 behind a velocity loop)
