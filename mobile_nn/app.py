@@ -456,6 +456,11 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
         adaptive[s] = plain.get("neural_adaptive") or {}
         if not isinstance(adaptive[s], dict):
             raise ConfigError(f"scenario_defs.{s}.neural_adaptive: must be a mapping of controller keys")
+    mlp = OmegaConf.load(ctrl_dir / "mlp.yaml")
+    for where, over in [("neural_adaptive", cfg.neural_adaptive)] + [
+            (f"scenario_defs.{s}.neural_adaptive", a) for s, a in adaptive.items()]:
+        if set(over) - set(mlp):  # a misspelt key would be ignored: the run would not be the one asked for
+            raise ConfigError(f"{where}.{sorted(set(over) - set(mlp))[0]}: not a key of conf/controller/mlp.yaml")
     seeds = [int(x) for x in cfg.seeds]
     if not seeds:
         raise ConfigError("seeds: needs at least one seed")
@@ -481,7 +486,6 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
                 runs[seed, extra] = run_dir
 
     root = OmegaConf.create({"robot": OmegaConf.to_container(cfg.robot, resolve=True)})
-    mlp = OmegaConf.load(ctrl_dir / "mlp.yaml")
     classical = {n: OmegaConf.load(ctrl_dir / f"{n}.yaml") for n in names if not n.startswith("neural")}
 
     def make(name, seed, case):

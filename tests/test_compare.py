@@ -69,6 +69,11 @@ BAD_COMPARE = [
      "scenario_defs.lemniscate_saturation.train_overrides"),
     (["scenarios=[lemniscate_offset_position]", "scenario_defs.lemniscate_offset_position.knobs.q0_offset=[0.2,nan,0]"],
      "q0_offset"),
+    (["+neural_adaptive.adapt_lrr=0.1"], "neural_adaptive.adapt_lrr"),
+    (["scenarios=[lemniscate_dynamics]", "+scenario_defs.lemniscate_dynamics.neural_adaptive.adapt_dealy=1"],
+     "scenario_defs.lemniscate_dynamics.neural_adaptive.adapt_dealy"),
+    (["scenarios=[paper_lemniscate]", "+scenario_defs.paper_lemniscate.neural_adaptive=3"],
+     "scenario_defs.paper_lemniscate.neural_adaptive"),
 ]
 
 
