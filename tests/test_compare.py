@@ -161,6 +161,21 @@ def test_horizon_one_equals_default(robot, scaling):
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
 
 
+def test_a_scenarios_neural_adaptive_overrides_reach_its_tracker(smoke_run, tmp_path):
+    """The dynamics scenario's adapt_delay=1 is what its adapting controller runs with: the
+    same run with the delay set back to 0 adapts differently."""
+    base = ["controllers=[neural_adaptive]", "scenarios=[lemniscate_dynamics]", "seeds=[0]", f"runs=[{smoke_run}]",
+            "progress=false", "scenario_defs.lemniscate_dynamics.knobs.periods=0.4"]
+    mse = []
+    for extra in ([], ["scenario_defs.lemniscate_dynamics.neural_adaptive.adapt_delay=0"]):
+        with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+            cfg = compose("compare", overrides=base + extra)
+        compare_main(cfg, tmp_path / f"c{len(mse)}")
+        mse.append(json.loads((tmp_path / f"c{len(mse)}" / "comparison_runs.json").read_text())[0]["tracking.mse"])
+    assert cfg.scenario_defs.lemniscate_dynamics.neural_adaptive.adapt_delay == 0
+    assert mse[0] != mse[1]
+
+
 def test_a_scenario_with_train_overrides_is_evaluated_with_its_own_runs(tmp_path):
     """The saturation scenario's neural runs are trained with the same actuator bound that
     the scenario applies; the other scenarios keep the plain runs."""
