@@ -459,8 +459,9 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
     mlp = OmegaConf.load(ctrl_dir / "mlp.yaml")
     for where, over in [("neural_adaptive", cfg.neural_adaptive)] + [
             (f"scenario_defs.{s}.neural_adaptive", a) for s, a in adaptive.items()]:
-        if set(over) - set(mlp):  # a misspelt key would be ignored: the run would not be the one asked for
-            raise ConfigError(f"{where}.{sorted(set(over) - set(mlp))[0]}: not a key of conf/controller/mlp.yaml")
+        unknown = sorted(set(over) - set(mlp))  # a misspelt key would be ignored: not the run asked for
+        if unknown:
+            raise ConfigError(f"{where}.{unknown[0]}: not a key of conf/controller/mlp.yaml")
     seeds = [int(x) for x in cfg.seeds]
     if not seeds:
         raise ConfigError("seeds: needs at least one seed")
@@ -490,8 +491,8 @@ def compare_main(cfg: DictConfig, out_dir: str | Path) -> float:
 
     def make(name, seed, case):
         if name.startswith("neural"):
-            extra = (cfg.neural_adaptive, adaptive[case.name]) if name == "neural_adaptive" else ()
-            run, c = runs[seed, variant[case.name]], OmegaConf.merge(mlp, {"adapt": False}, *extra)
+            adapting = (cfg.neural_adaptive, adaptive[case.name]) if name == "neural_adaptive" else ()
+            run, c = runs[seed, variant[case.name]], OmegaConf.merge(mlp, {"adapt": False}, *adapting)
         else:
             run, c = None, classical[name].copy()
             if cfg.tell_classical_v_max and case.scenario.v_max is not None and "v_max" in c.tracker:

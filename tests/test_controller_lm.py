@@ -122,19 +122,27 @@ def _restart_setup(*overrides):
     return build_parts(cfg), run_config(cfg)
 
 
-def test_restarts_keep_the_candidate_that_tracks_best():
+def _spoiled_candidates():
+    """Three candidates whose first (the run's own draw) is spoiled, their start weights,
+    and each trained alone for the restart epochs: (best MSE, trained copy) per candidate."""
     parts, rc = _restart_setup("controller.restarts=3", "controller.restart_epochs=2")
     m = build_member(parts, rc, 0)
     assert len(m.controllers) == 3
     with torch.no_grad():  # spoil the run's own draw: wheel speeds far beyond any reference
         m.controllers[0].Wb.fill_(-40.0)
     starts = copy.deepcopy(m.controllers)  # the restarts train the candidates in place
+    stage = dataclasses.replace(rc.controller.stage, epochs=2, keep_best=True, stop_at_mse=None)
+    alone = []
+    for c in copy.deepcopy(starts):  # each candidate trained alone, as the restarts train it
+        alone.append((fit_controllers(Members([c]), Members([m.predictors[0]]), parts.robot, [m], rc,
+                                      stage).best_mse[0], c))
+    return parts, rc, m, starts, alone
+
+
+def test_restarts_keep_the_candidate_that_tracks_best():
+    parts, rc, m, _, alone = _spoiled_candidates()
     rows = [{}]
     chosen, = best_controllers([m], Members([m.predictors[0]]), parts.robot, rc, rows)
-    # each candidate trained alone, as the restarts train it
-    stage = dataclasses.replace(rc.controller.stage, epochs=2, keep_best=True, stop_at_mse=None)
-    alone = [(fit_controllers(Members([c]), Members([m.predictors[0]]), parts.robot, [m], rc, stage).best_mse[0], c)
-             for c in starts]
     best = min(range(3), key=lambda j: alone[j][0])
     assert alone[0][0] > 10 * alone[best][0]  # the spoiled draw is far worse
     assert rows[0]["controller.restart_choice"] == best != 0
@@ -146,16 +154,10 @@ def test_restarts_keep_the_candidate_that_tracks_best():
 def test_restarts_end_at_the_first_candidate_at_stop_at_mse():
     """With stop_at_mse the spoiled first draw is passed over, the first candidate at the
     target is kept, and the candidates after it are never trained."""
-    parts, rc = _restart_setup("controller.restarts=3", "controller.restart_epochs=2")
-    m = build_member(parts, rc, 0)
-    with torch.no_grad():
-        m.controllers[0].Wb.fill_(-40.0)
-    starts = copy.deepcopy(m.controllers)
-    stage = dataclasses.replace(rc.controller.stage, epochs=2, keep_best=True, stop_at_mse=None)
-    alone = [fit_controllers(Members([copy.deepcopy(c)]), Members([m.predictors[0]]), parts.robot, [m], rc,
-                             stage).best_mse[0] for c in starts]
-    stop = 1.001 * max(alone[1:])
-    assert alone[0] > stop  # only the spoiled draw misses the target
+    parts, rc, m, starts, alone = _spoiled_candidates()
+    mse = [v for v, _ in alone]
+    stop = 1.001 * max(mse[1:])
+    assert mse[0] > stop  # only the spoiled draw misses the target
     rc = dataclasses.replace(rc, controller=dataclasses.replace(
         rc.controller, stage=dataclasses.replace(rc.controller.stage, stop_at_mse=stop)))
     rows = [{}]
