@@ -191,6 +191,14 @@ def _eval_cfg(*overrides):
         return compose("evaluate", overrides=list(overrides))
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_a_run_evaluates_in_either_dtype(policy_run, tmp_path, dtype):
+    """Evaluation casts the run's networks to its own dtype, whichever the run trained in,
+    and tracks as the run's own closed loop did (float32 rounding apart)."""
+    mse = evaluate_main(_eval_cfg(f"run={policy_run}", f"dtype={dtype}", "figures=false"), tmp_path / "out")
+    assert mse == pytest.approx(json.loads((policy_run / "metrics.json").read_text())["tracking.mse"], rel=1e-4)
+
+
 BAD = [
     ("scenario.noise_std=[-0.1,0,0]", "scenario.noise_std"),
     ("scenario.v_max=-1", "scenario.v_max"),
