@@ -242,6 +242,8 @@ def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
         raise ConfigError(f"{key}.{e}") from None
     if key == "controller" and sc.error_units != "network":
         raise ConfigError(f"{key}.error_units: identification stages only (the controller's loss is eq. 32's)")
+    if key == "controller" and sc.patience is not None:
+        raise ConfigError(f"{key}.patience: identification stages only (the controller stops at stop_at_mse)")
     if sc.gradient == "full" and sc.mode != "batched":
         raise ConfigError(f"{key}.gradient=full needs {key}.mode=batched (per-pattern steps truncate by design)")
     residual, lbfgs = is_residual_optimizer(probe), isinstance(probe, torch.optim.LBFGS)

@@ -248,11 +248,6 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             res.target_reached_unix = time.time()  # wall clock, for benchmarks/time_to_target.py
         return now
 
-    def keep_stopped(frozen: dict | None, before: list[bool]) -> None:
-        """Put back the weights of the members that had stopped before these updates."""
-        if frozen is not None:
-            controller.load_state_dict(controller.take(frozen, torch.tensor([not b for b in before])))
-
     def epoch_rollout(c, p, q_ref, q0):
         ro = rollout(c, plant, q_ref, q0, n_steps, predictor=p)
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
@@ -317,43 +312,40 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             grow = [a and not n for a, n in zip(active, now)]  # who trained this epoch
             if all(stopped):
                 break
-            before = list(stopped)
-            frozen = controller.state_dict() if any(before) else None
             chunks = torch.arange(n_steps).tensor_split(cfg.updates_per_epoch)
             model_sq = 0.0
-            for idx in chunks:
-                # r_ext[..., j, :] = q_r(k + j) for the chunk's steps k, j = 0..H+1
-                r_ext = torch.stack([q_ref[..., idx + j, :] for j in range(horizon + 2)], -2)
-                st = tuple(s[..., idx, :] for s in states)
-                q_i, up_i = q[..., idx, :], u_prev[..., idx, :]
-                if least_squares:
-                    with torch.no_grad():  # the one-step model error at the weights before the step
-                        model_sq = model_sq + run(one_step_error, q_i, up_i, st, r_ext) * len(idx)
-                    # one reference window per sample: the shared reference broadcast over the robots
-                    r_all = r_ext.reshape(r_ext.shape[:lead] + (1,) * (q_i.dim() - r_ext.dim() + 1)
-                                          + r_ext.shape[lead:]).expand(q_i.shape[:-1] + r_ext.shape[-2:])
-                    opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(r_all, 2),
-                             *(samples(x, 1) for x in st), frozen=through)
-                    continue
-                first = []  # the one-step model error at the chunk's weights before the step
+            with controller.holding(list(stopped)):
+                for idx in chunks:
+                    # r_ext[..., j, :] = q_r(k + j) for the chunk's steps k, j = 0..H+1
+                    r_ext = torch.stack([q_ref[..., idx + j, :] for j in range(horizon + 2)], -2)
+                    st = tuple(s[..., idx, :] for s in states)
+                    q_i, up_i = q[..., idx, :], u_prev[..., idx, :]
+                    if least_squares:
+                        with torch.no_grad():  # the one-step model error at the weights before the step
+                            model_sq = model_sq + run(one_step_error, q_i, up_i, st, r_ext) * len(idx)
+                        # one reference window per sample: the shared reference broadcast over the robots
+                        r_all = r_ext.reshape(r_ext.shape[:lead] + (1,) * (q_i.dim() - r_ext.dim() + 1)
+                                              + r_ext.shape[lead:]).expand(q_i.shape[:-1] + r_ext.shape[-2:])
+                        opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(r_all, 2),
+                                 *(samples(x, 1) for x in st), frozen=through)
+                        continue
+                    first = []  # the one-step model error at the chunk's weights before the step
 
-                def closure():
-                    opt.zero_grad(set_to_none=True)
-                    loss, msq = run(chunk_loss, q_i, up_i, st, r_ext)
-                    loss.sum().backward()  # members share no weights: each gets its own gradient
-                    check_finite(loss, params, stage, ep)
-                    first.append(msq)
-                    return loss
-                opt.step(closure)  # a closure, so torch.optim.LBFGS works here too
-                model_sq = model_sq + first[0] * len(idx)
-            keep_stopped(frozen, before)
+                    def closure():
+                        opt.zero_grad(set_to_none=True)
+                        loss, msq = run(chunk_loss, q_i, up_i, st, r_ext)
+                        loss.sum().backward()  # members share no weights: each gets its own gradient
+                        check_finite(loss, params, stage, ep)
+                        first.append(msq)
+                        return loss
+                    opt.step(closure)  # a closure, so torch.optim.LBFGS works here too
+                    model_sq = model_sq + first[0] * len(idx)
             model_mse = controller.per_member(model_sq / n_steps)
         else:
             before = list(stopped)
-            frozen = controller.state_dict() if any(before) else None
-            mse, model_mse = _online_epoch(run, plant, q_ref, q0, n_steps, opt, frame, params, stage, ep,
-                                           smoothness_weight)
-            keep_stopped(frozen, before)
+            with controller.holding(before):
+                mse, model_mse = _online_epoch(run, plant, q_ref, q0, n_steps, opt, frame, params, stage, ep,
+                                               smoothness_weight)
             mse, model_mse = controller.per_member(mse), controller.per_member(model_mse)
             active = [not s for s in before]
             res.record(mse, ep, controller, cfg.keep_best, stage, active=active)

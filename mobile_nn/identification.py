@@ -166,6 +166,12 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
                          f"use mobile_nn.lm.LevenbergMarquardt or a first-order optimiser")
     q_t = data.q[..., 1:, :]
     start = checkpoint.restore(members, opt, res) if checkpoint is not None else 0
+
+    def stale(ep: int) -> list[bool]:
+        """Members whose best epoch lies ``cfg.patience`` epochs or more behind ``ep``."""
+        return [cfg.patience is not None and bool(h) and ep - b >= cfg.patience
+                for h, b in zip(res.history, res.best_epoch)]
+    stopped = stale(start - 1)  # a stopped member's weights stay as they are, as its single run ends
     bar = tqdm(range(start, cfg.epochs), desc=f"predictor/{stage}", disable=not progress, leave=False,
                dynamic_ncols=True, initial=start, total=cfg.epochs)
     for ep in bar:
@@ -175,40 +181,53 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
             with torch.no_grad():
                 pred, (q_in, *state) = call(lambda p, u, q: _record(p, u, q, parallel), [members], data.u, data.q)
                 mse = members.mean(pose_sq_error(q_t, pred))
-            res.record(mse, ep, members, cfg.keep_best, stage)
-            if cfg.gradient == "full":
-                _full_gradient_updates(members, data, cfg, opt, parallel, params, stage, ep)
-            elif is_residual_optimizer(opt):
-                flat = [x.flatten(-3, -2) for x in (data.u, q_in, *state, q_t)]  # one axis of patterns
-                for _ in range(cfg.updates_per_epoch):
-                    opt.step(members, lambda p, *a: _residual(p, *a, units=cfg.error_units), *flat)
-            else:
-                for idx in torch.arange(data.u.shape[-2]).tensor_split(cfg.updates_per_epoch):
-                    args = (data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state),
-                            q_t[..., idx, :])
-
-                    def closure():
-                        opt.zero_grad(set_to_none=True)
-                        loss = call(lambda p, *a: _loss(p, *a, units=cfg.error_units), [members], *args)
-                        loss.sum().backward()  # members share no weights: each gets its own gradient
-                        check_finite(loss, params, stage, ep)
-                        return loss
-                    opt.step(closure)
+            res.record(mse, ep, members, cfg.keep_best, stage, active=[not s for s in stopped])
+            stopped = stale(ep)
+            if not all(stopped):
+                with members.holding(stopped):
+                    _batched_updates(members, data, cfg, opt, parallel, params, stage, ep, q_in, state)
         else:
             # online MSE accumulated while the weights moved: the snapshot is the end-of-epoch one
-            mse = _per_pattern_epoch(members, data, opt, parallel, params, stage, ep, cfg.error_units)
-            res.record(mse, ep, members, cfg.keep_best, stage)
+            with members.holding(stopped):
+                mse = _per_pattern_epoch(members, data, opt, parallel, params, stage, ep, cfg.error_units)
+            res.record(mse, ep, members, cfg.keep_best, stage, active=[not s for s in stopped])
+            stopped = stale(ep)
         if log is not None:
             log(f"predictor/{stage}_mse", mse, ep)
         bar.set_postfix(mse=f"{min(mse):.2e}", refresh=False)
         if checkpoint is not None:
             checkpoint.after_epoch(ep, members, opt, res)
+        if all(stopped):
+            break
     bar.close()
     final = members.per_member(predictor_mse(members, data, parallel))
     if cfg.keep_best and res.restore_best(members, final):
         final = members.per_member(predictor_mse(members, data, parallel))
     res.best_state, res.final_mse = None, final
     return res
+
+
+def _batched_updates(members: Members, data, cfg: StageConfig, opt, parallel, params, stage, ep, q_in, state):
+    """One epoch's ``updates_per_epoch`` steps on every pattern's loss (the recorded pose
+    inputs and states ``q_in``, ``state`` are inputs with the truncated gradient)."""
+    if cfg.gradient == "full":
+        return _full_gradient_updates(members, data, cfg, opt, parallel, params, stage, ep)
+    q_t = data.q[..., 1:, :]
+    if is_residual_optimizer(opt):
+        flat = [x.flatten(-3, -2) for x in (data.u, q_in, *state, q_t)]  # one axis of patterns
+        for _ in range(cfg.updates_per_epoch):
+            opt.step(members, lambda p, *a: _residual(p, *a, units=cfg.error_units), *flat)
+        return
+    for idx in torch.arange(data.u.shape[-2]).tensor_split(cfg.updates_per_epoch):
+        args = (data.u[..., idx, :], q_in[..., idx, :], tuple(s[..., idx, :] for s in state), q_t[..., idx, :])
+
+        def closure():
+            opt.zero_grad(set_to_none=True)
+            loss = call(lambda p, *a: _loss(p, *a, units=cfg.error_units), [members], *args)
+            loss.sum().backward()  # members share no weights: each gets its own gradient
+            check_finite(loss, params, stage, ep)
+            return loss
+        opt.step(closure)
 
 
 def _full_gradient_updates(members: Members, data, cfg: StageConfig, opt, parallel, params, stage, ep) -> None:

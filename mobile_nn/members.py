@@ -7,6 +7,7 @@ PyTorch model-ensembling recipe). A single run is not stacked: ``fn`` gets the m
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 from typing import Any, Callable, Sequence
 
@@ -99,6 +100,15 @@ class Members:
         if not self.stacked:
             return cur if bool(which.reshape(())) else snapshot
         return {k: torch.where(which.reshape((-1,) + (1,) * (v.dim() - 1)), cur[k], v) for k, v in snapshot.items()}
+
+    @contextlib.contextmanager
+    def holding(self, which: Sequence[bool]):
+        """The members where ``which`` is set leave the block with the weights they entered
+        it with (members that have stopped training, in a population still training others)."""
+        frozen = self.state_dict() if any(which) else None
+        yield
+        if frozen is not None:
+            self.load_state_dict(self.take(frozen, torch.tensor([not w for w in which])))
 
     def metadata(self) -> dict[str, Any]:
         return self.module.metadata() if hasattr(self.module, "metadata") else {}

@@ -41,7 +41,10 @@ class StageConfig:
             (each component over its largest one-step increment, so x, y and theta weigh
             alike) or ``physical`` (m and rad, the units the reported MSEs are in).
         stop_at_mse: controller stage only: stop early at the first epoch whose monitored
-            closed-loop tracking MSE is <= this (None: run every epoch)."""
+            closed-loop tracking MSE is <= this (None: run every epoch).
+        patience: identification only: a member whose monitored MSE has not improved for
+            this many epochs trains no further, and the stage ends when every member has
+            stopped (None: run every epoch)."""
 
     epochs: int = 100
     lr: float = 0.01
@@ -54,6 +57,7 @@ class StageConfig:
     updates_per_epoch: int = 1
     stop_at_mse: float | None = None
     error_units: str = "network"
+    patience: int | None = None
 
     def __post_init__(self):
         # each test checks the type first: a string gives this ValueError, never a TypeError
@@ -69,6 +73,8 @@ class StageConfig:
                  "an integer >= 1"),
                 ("error_units", self.error_units in UNITS, f"one of {UNITS}"),
                 ("keep_best", isinstance(self.keep_best, bool), "true or false"),
+                ("patience", self.patience is None or (type(self.patience) is int and self.patience >= 1),
+                 "an integer >= 1 or null"),
                 ("stop_at_mse", self.stop_at_mse is None or (is_real(self.stop_at_mse) and self.stop_at_mse > 0),
                  "a positive finite number or null")):
             if not ok:

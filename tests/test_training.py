@@ -163,6 +163,31 @@ def test_predictor_keep_best_never_ends_worse_than_start(scaling, data):
     assert res.final_mse[0] <= mse0 * (1 + 1e-12)
 
 
+def test_patience_ends_a_stage_that_stops_improving(scaling, data):
+    # plain SGD with a large step: epoch 0 stays the best, so 3 more epochs end the stage
+    p = ModifiedElman(scaling, generator=_gen(0))
+    w0 = {k: v.clone() for k, v in p.state_dict().items()}
+    res = _train_p(p, data, StageConfig(epochs=20, lr=5.0, optimizer=SGD, keep_best=True, patience=3))
+    assert len(res.history[0]) == 4 and res.best_epoch == [0]
+    assert all(torch.equal(v, w0[k]) for k, v in p.state_dict().items())
+
+
+def test_patience_stops_each_population_member_where_its_single_run_ends(scaling, data):
+    """Members stop at different epochs; each ends as its own single run does."""
+    cfg = StageConfig(epochs=30, lr=0.05, optimizer=Adam, keep_best=False, patience=2)
+    singles = [ModifiedElman(scaling, generator=_gen(s)) for s in range(4)]
+    pop = Members([ModifiedElman(scaling, generator=_gen(s)) for s in range(4)])
+    res_pop = train_predictor(pop, ExcitationData(*(x.expand(4, *x.shape) for x in (data.u, data.q)), data.trials),
+                              cfg, parallel=False, stage="sp", progress=False)
+    runs = [_train_p(p, data, cfg) for p in singles]
+    assert len({len(r.history[0]) for r in runs}) > 1  # the members really stop apart
+    for i, (p, r) in enumerate(zip(singles, runs)):
+        assert len(res_pop.history[i]) == len(r.history[0])
+        torch.testing.assert_close(torch.tensor(res_pop.history[i]), torch.tensor(r.history[0]), rtol=1e-9, atol=0)
+        for k, v in p.state_dict().items():
+            torch.testing.assert_close(pop.member(i).state_dict()[k], v, rtol=1e-9, atol=1e-12)
+
+
 def test_controller_keep_best_restores_the_best_epoch(robot, scaling, short_ref):
     ctrl = MLPController(scaling, generator=_gen(0))
     res = _train_c(ctrl, None, robot, short_ref, _q0(), StageConfig(epochs=4, lr=0.3, optimizer=SGD, keep_best=True),
@@ -295,7 +320,8 @@ def test_predictor_controller_training_never_yields_nan(robot, scaling, trained_
 
 @pytest.mark.parametrize("kw", [dict(epochs=-1), dict(epochs=1.5), dict(lr=0.0), dict(lr=-1.0),
                                 dict(lr=float("nan")), dict(optimizer="rmsprop"), dict(mode="nope"),
-                                dict(schedule="nope"), dict(lr_final=0.0), dict(updates_per_epoch=0)])
+                                dict(schedule="nope"), dict(lr_final=0.0), dict(updates_per_epoch=0),
+                                dict(patience=0), dict(patience=2.5)])
 def test_stage_config_validation(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         StageConfig(**kw)

@@ -14,6 +14,7 @@ series_parallel:
   schedule: constant
   lr_final: 1.0
   keep_best: true
+  patience: null           # epochs without a better MSE before the stage ends (null: all epochs)
   updates_per_epoch: 5     # optimiser steps per epoch
 parallel:
   epochs: 100
@@ -27,4 +28,5 @@ parallel:
   schedule: constant
   lr_final: 1.0
   keep_best: true
+  patience: 10             # its truncated steps seldom lower the free run (docs/paper.md)
   updates_per_epoch: 1

@@ -13,6 +13,7 @@ series_parallel:
   schedule: constant
   lr_final: 1.0
   keep_best: false
+  patience: null
   updates_per_epoch: 1
 parallel:
   epochs: 3357
@@ -26,4 +27,5 @@ parallel:
   schedule: constant
   lr_final: 1.0
   keep_best: false
+  patience: null
   updates_per_epoch: 1
