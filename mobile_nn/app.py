@@ -390,8 +390,7 @@ def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "
     if kind == "neural":
         if run_dir is None:
             raise ConfigError("run=null: the neural controller needs run=<training run dir>")
-        # evaluation runs in its own dtype, whatever the run was trained in (widening is exact)
-        predictor, controller = (m.to(DTYPES[cfg.get("dtype", "float64")]) for m in load_run_models(run_dir))
+        predictor, controller = load_run_models(run_dir)
         try:  # NeuralTracker checks its arguments (the ones not given take its defaults)
             return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)), name=name,
                                  **{k: ccfg[k] for k in ("adapt_lr", "adapt_optimizer", "frame", "adapt_error",

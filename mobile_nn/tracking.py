@@ -88,6 +88,10 @@ class NeuralTracker(TrackingController):
 
     def reset(self, q0, ref):
         super().reset(q0, ref)
+        # the networks run in the episode's dtype, whichever they were trained in (widening is exact)
+        for m in (self.controller, self.predictor):
+            if m is not None:
+                m.to(q0.dtype)
         # every run starts from the trained weights, whatever an earlier run adapted
         self.controller.load_state_dict(self._initial)
         # the predictor runs beside the robot only when it is needed, for adaptation

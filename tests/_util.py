@@ -49,3 +49,9 @@ def once_per_session(tmp_path_factory, name: str, make: Callable[[Path], None]) 
             make(run_dir)
             done.touch()
     return run_dir
+
+
+def dtype_tol(x, f64: float, f32: float) -> float:
+    """The tolerance between two ways of computing ``x`` (a tensor or an array): ``f64`` for
+    float64 data, ``f32`` for float32, whose rounding is 2^29 times coarser."""
+    return f64 if str(x.dtype).endswith("float64") else f32

@@ -31,7 +31,7 @@ def smoke_run(tmp_path_factory) -> Path:
 
 
 #: a smoke run whose controller drives well enough for the policy / export / env tests
-POLICY_RUN_OVERRIDES = ("experiment=smoke", "figures=false", "controller.epochs=60", "controller.train_periods=1",
+POLICY_RUN_OVERRIDES = ("experiment=smoke", "dtype=float64", "figures=false", "controller.epochs=60", "controller.train_periods=1",
                         "identification.restart_epochs=10")  # a predictor good enough to drive with
 
 

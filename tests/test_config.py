@@ -80,7 +80,7 @@ def test_default_composition():
     assert choices["experiment"] is None
     assert cfg.predictor._target_.endswith("ModifiedElman")
     assert cfg.trajectory._target_.endswith("Lemniscate")
-    assert cfg.seed == 0 and cfg.dtype == "float64"
+    assert cfg.seed == 0 and cfg.dtype == "float32"
 
 
 def test_paper_experiment():

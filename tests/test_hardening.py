@@ -217,7 +217,7 @@ def diverged(tmp_path_factory) -> dict:
     cases = {"controller": ["controller/optimizer=sgd", "controller.lr=1e9"],
              "series_parallel": [f"identification.series_parallel.{sgd}",
                                  "~identification.series_parallel.optimizer.damping",  # an LM argument
-                                 "identification.series_parallel.lr=1e6",
+                                 "identification.series_parallel.lr=1e4",  # finite for a step, then inf
                                  "identification.restarts=1"]}  # no multi-start pre-stage: this is the first
     procs = _run_all([_cmd(TRAIN, *RUN, *ov, f"hydra.run.dir={root / s}") for s, ov in cases.items()])
     return {s: (p, root / s) for s, p in zip(cases, procs)}

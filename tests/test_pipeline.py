@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from _util import REPO, train_cmd, train_env
+from _util import REPO, dtype_tol, train_cmd, train_env
 from mobile_nn.robot import Unicycle
 
 METRIC_KEYS = [
@@ -71,7 +71,7 @@ def test_rollout_replays_through_eq_4(rollout):
     u = torch.as_tensor(rollout["u"])
     replay = robot.rollout(q[0], u)
     assert replay.shape == q.shape
-    assert (replay - q).abs().max() < 1e-9
+    assert (replay - q).abs().max() < dtype_tol(q, 1e-9, 1e-5)
 
 
 def test_rollout_starts_at_the_configured_pose(rollout, run_cfg):
@@ -80,17 +80,18 @@ def test_rollout_starts_at_the_configured_pose(rollout, run_cfg):
 
 
 def test_tracking_mse_recomputed_from_rollout(rollout, smoke_metrics):
+    rel = dtype_tol(rollout["q"], 1e-10, 1e-5)  # NumPy sums in another order than torch
     e = rollout["q_ref"][1:] - rollout["q"][1:]
     sq = e[:, 0] ** 2 + e[:, 1] ** 2 + _wrap(e[:, 2]) ** 2
-    assert sq.mean() == pytest.approx(smoke_metrics["tracking.mse"], rel=1e-10, abs=1e-14)
+    assert sq.mean() == pytest.approx(smoke_metrics["tracking.mse"], rel=rel, abs=1e-14)
     d2 = e[:, 0] ** 2 + e[:, 1] ** 2
-    assert np.sqrt(d2.mean()) == pytest.approx(smoke_metrics["tracking.position_rmse"], rel=1e-10)
-    assert np.sqrt(d2).max() == pytest.approx(smoke_metrics["tracking.max_position_error"], rel=1e-10)
-    assert np.sqrt((_wrap(e[:, 2]) ** 2).mean()) == pytest.approx(smoke_metrics["tracking.heading_rmse"], rel=1e-10)
+    assert np.sqrt(d2.mean()) == pytest.approx(smoke_metrics["tracking.position_rmse"], rel=rel)
+    assert np.sqrt(d2).max() == pytest.approx(smoke_metrics["tracking.max_position_error"], rel=rel)
+    assert np.sqrt((_wrap(e[:, 2]) ** 2).mean()) == pytest.approx(smoke_metrics["tracking.heading_rmse"], rel=rel)
     u = rollout["u"]
-    assert (u ** 2).sum(-1).mean() == pytest.approx(smoke_metrics["tracking.control_effort"], rel=1e-10)
+    assert (u ** 2).sum(-1).mean() == pytest.approx(smoke_metrics["tracking.control_effort"], rel=rel)
     du = np.diff(u, axis=0)
-    assert (du ** 2).sum(-1).mean() == pytest.approx(smoke_metrics["tracking.control_smoothness"], rel=1e-10)
+    assert (du ** 2).sum(-1).mean() == pytest.approx(smoke_metrics["tracking.control_smoothness"], rel=rel)
 
 
 @pytest.mark.parametrize("name, kind", [("predictor.pt", "elman"), ("controller.pt", "mlp")])

@@ -13,7 +13,9 @@ relative from its single run on seed 8). With the current default the members of
 smoke run agree with their single runs to <= 1.1e-11 (seeds 4-8), and the end-to-end
 comparisons allow 1e-6: far above rounding, far below any difference between seeds
 (O(1)); integers are compared exactly. Past 1e-6, either the batching is wrong or the
-recipe has become that sensitive, and either is worth knowing.
+recipe has become that sensitive, and either is worth knowing. These runs are float64
+(the default dtype is float32, whose rounding is 2^29 times coarser; docs/sweeps.md says
+how far float32 members and single runs agree).
 """
 import dataclasses
 import json
@@ -42,7 +44,9 @@ LM_FLOAT32_FIRST_STEP_REL = 1e-3
 
 def _compose(*overrides):
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        return compose("config", overrides=["experiment=smoke", "figures=false", "progress=false", *overrides])
+        # float64, the precision these comparisons are stated in (the default is float32)
+        return compose("config", overrides=["experiment=smoke", "dtype=float64", "figures=false", "progress=false",
+                                            *overrides])
 
 
 def _numeric(m):
