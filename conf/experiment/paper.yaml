@@ -6,6 +6,7 @@ defaults:
   - override /identification: paper
   - override /controller/optimizer: sgd
 
+dtype: float64             # double precision, as the paper's recipe was measured
 excitation:
   n_sequences: 1
 predictor:

@@ -5,6 +5,7 @@
 # the error in m and rad (the units of the paper's MSE). Answers
 # whether the paper's free-run figure (7.3e-6) is reachable on its own data; the held-out
 # free run (predictor.validation_parallel_mse) says what such a fit is worth.
+dtype: float64             # the paper's figure is ~1e-6: fitted in double precision, as it was measured
 excitation:
   n_sequences: 1
 predictor:
@@ -19,6 +20,7 @@ identification:
     gradient: full
     error_units: physical  # minimise the free run's error in m and rad, the units of the paper's figure
     updates_per_epoch: 5
+    patience: null         # every epoch: this stage does lower the free run
     optimizer:
       _target_: mobile_nn.lm.LevenbergMarquardt
       _partial_: true
