@@ -5,6 +5,9 @@
 # comparison page.
 defaults:
   - override /trajectory: mixed
+# float64: in float32 the 8-step Gauss-Newton solves ended worse (seeds 0-2: circle 3.3 mm,
+# rounded square 2.1, figure-8 3.7, offset starts 4.9, lemniscate 2.0e-4)
+dtype: float64
 controller:
   epochs: 120
   horizon: 8   # an 8-step lookahead: rounded square 1.8 mm and offset starts 3.6 mm, against 2.1 and 4.8 mm at 5 steps

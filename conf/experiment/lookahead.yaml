@@ -1,9 +1,12 @@
 # @package _global_
 # The controller that tracks the paper's lemniscate best: an 8-step lookahead through the
-# frozen predictor (the NMPC baseline's horizon) and twice the epochs. Over seeds 0-2 it
-# reaches tracking MSE 1.03e-4 (the default: 1.17e-4; NMPC 9.42e-5) with a 43-47 s
-# controller stage (the default: ~11 s), at the price of rougher commands (smoothness
-# 0.042 against 0.039). Measured by scripts/compare.py: see the docs' comparison page.
+# frozen predictor (the NMPC baseline's horizon) and twice the epochs, in float64. Over
+# seeds 0-2 it reaches tracking MSE 1.03e-4 (the default: 1.22e-4; NMPC 9.42e-5) with a
+# 37-42 s controller stage, at the price of rougher commands (smoothness 0.042). In
+# float32 the same recipe ended at 1.12e-4 (1.17 / 1.08 / 1.10e-4) in 25-27 s: the 8-step
+# Gauss-Newton solves need the precision. Measured by scripts/compare.py: see the docs'
+# comparison page.
+dtype: float64
 controller:
   horizon: 8
   epochs: 90
