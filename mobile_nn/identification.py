@@ -167,8 +167,7 @@ def train_predictor(members: Members, data: ExcitationData, cfg: StageConfig, pa
     q_t = data.q[..., 1:, :]
     start = checkpoint.restore(members, opt, res) if checkpoint is not None else 0
 
-    def stale(ep: int) -> list[bool]:
-        """Members whose best epoch lies ``cfg.patience`` epochs or more behind ``ep``."""
+    def stale(ep: int) -> list[bool]:  # the members whose best epoch is cfg.patience or more behind ep
         return [cfg.patience is not None and bool(h) and ep - b >= cfg.patience
                 for h, b in zip(res.history, res.best_epoch)]
     stopped = stale(start - 1)  # a stopped member's weights stay as they are, as its single run ends
