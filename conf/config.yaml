@@ -14,7 +14,7 @@ defaults:
 
 seed: 0
 population: 1           # N > 1: train N seeds (seed, seed+1, ...) as one batched run (vmap over the members)
-dtype: float32          # float32 | float64 (float32: half the time, the same tracking over 16 seeds; docs/performance.md)
+dtype: float32          # float32 | float64 (float32: half the time, the same tracking over 16 and 64 seeds; docs/configuration.md)
 threads: 1              # torch intra-op threads; tiny networks run fastest on one
 progress: true          # tqdm bar per training stage
 figures: true           # write figures/ (and add them to TensorBoard)
