@@ -2,7 +2,7 @@
 # The controller that tracks the paper's lemniscate best: an 8-step lookahead through the
 # frozen predictor (the NMPC baseline's horizon) and twice the epochs, in float64. Over
 # seeds 0-2 it reaches tracking MSE 1.03e-4 (the default: 1.22e-4; NMPC 9.42e-5) with a
-# 37-42 s controller stage, at the price of rougher commands (smoothness 0.042). In
+# 29-31 s controller stage (restarts included), at the price of rougher commands (smoothness 0.042). In
 # float32 the same recipe ended at 1.12e-4 (1.17 / 1.08 / 1.10e-4) in 25-27 s: the 8-step
 # Gauss-Newton solves need the precision. Measured by scripts/compare.py: see the docs'
 # comparison page.
