@@ -253,35 +253,30 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
         return ro.q, ro.u_prev, ro.states, mse
 
-    def window(c, p, q_m, up, st, r_ext, n=horizon):
-        """The n-step (default H) rollout of the frozen model from visited poses, the
-        controller closing the loop on the model's predictions: per step, the reference,
-        the prediction and the change of command."""
+    def window(c, p, q_m, up, st, r_ext, moved, n=horizon):
+        """The n-step (default H) rollout of the frozen model from visited poses, the controller
+        closing the loop on the model's predictions: per step, the reference, the prediction and
+        the change of command (none at a start, ``moved`` 0: its ``up`` is the rest input)."""
         steps = []
         for j in range(n):
             u = c(c.features(q_m, r_ext[..., j + 1, :], r_ext[..., j + 2, :], up))
             q_m, st = _predict(p, plant, u, q_m, st)
-            steps.append((r_ext[..., j + 1, :], q_m, u - up))
+            steps.append((r_ext[..., j + 1, :], q_m, (u - up) * moved[..., None] if j == 0 else u - up))
             up = u
         return steps
 
-    def chunk_loss(c, p, q_m, up, st, r_ext):
+    def chunk_loss(c, p, q_m, up, st, r_ext, moved):
         """The H-step loss from the visited poses of one chunk, and the one-step model error."""
-        steps = window(c, p, q_m, up, st, r_ext)
+        steps = window(c, p, q_m, up, st, r_ext, moved)
         loss = sum(model_loss(r, qm, frame).mean() + 0.5 * smoothness_weight * (du ** 2).sum(-1).mean()
                    for r, qm, du in steps)
         return loss, pose_sq_error(steps[0][0], steps[0][1].detach()).mean()
 
-    def one_step_error(c, p, q_m, up, st, r_ext):
-        """:func:`chunk_loss`'s one-step model error alone (no H-step rollout)."""
-        (r, qm, _), = window(c, p, q_m, up, st, r_ext, n=1)
-        return pose_sq_error(r, qm).mean()
-
-    def residual(c, p, q_m, up, r_ext, *st):
+    def residual(c, p, q_m, up, r_ext, moved, *st):
         """The same loss as residuals of one visited pose (or a batch of them), for a
         least-squares optimiser: 0.5 |r|^2 is :func:`chunk_loss`'s term."""
         w = smoothness_weight ** 0.5
-        return torch.cat([t for r, qm, du in window(c, p, q_m, up, st, r_ext)
+        return torch.cat([t for r, qm, du in window(c, p, q_m, up, st, r_ext, moved)
                           for t in ((robot_frame_error(r, qm), w * du) if w > 0 else (robot_frame_error(r, qm),))], -1)
 
     lead = 1 if controller.stacked else 0
@@ -320,20 +315,21 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                     r_ext = torch.stack([q_ref[..., idx + j, :] for j in range(horizon + 2)], -2)
                     st = tuple(s[..., idx, :] for s in states)
                     q_i, up_i = q[..., idx, :], u_prev[..., idx, :]
+                    moved = (idx > 0).to(q.dtype).expand(q_i.shape[:-1])
                     if least_squares:
                         with torch.no_grad():  # the one-step model error at the weights before the step
-                            model_sq = model_sq + run(one_step_error, q_i, up_i, st, r_ext) * len(idx)
+                            model_sq = model_sq + run(chunk_loss, q_i, up_i, st, r_ext, moved)[1] * len(idx)
                         # one reference window per sample: the shared reference broadcast over the robots
                         r_all = r_ext.reshape(r_ext.shape[:lead] + (1,) * (q_i.dim() - r_ext.dim() + 1)
                                               + r_ext.shape[lead:]).expand(q_i.shape[:-1] + r_ext.shape[-2:])
                         opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(r_all, 2),
-                                 *(samples(x, 1) for x in st), frozen=through)
+                                 samples(moved, 0), *(samples(x, 1) for x in st), frozen=through)
                         continue
                     first = []  # the one-step model error at the chunk's weights before the step
 
                     def closure():
                         opt.zero_grad(set_to_none=True)
-                        loss, msq = run(chunk_loss, q_i, up_i, st, r_ext)
+                        loss, msq = run(chunk_loss, q_i, up_i, st, r_ext, moved)
                         loss.sum().backward()  # members share no weights: each gets its own gradient
                         check_finite(loss, params, stage, ep)
                         first.append(msq)
@@ -373,10 +369,10 @@ def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep, smoot
     """The paper's rule: a gradient step after every control step, then the plant moves.
     Returns the first robot's tracking and model MSE over the epoch."""
 
-    def step(c, p, q, st, up, r1, r2):
+    def step(c, p, q, st, up, r1, r2, w):  # w = 0 at k = 0: the rest input is no command
         u = c(c.features(q, r1, r2, up))
         q_m, st = _predict(p, plant, u, q, st)
-        loss = model_loss(r1, q_m, frame).mean() + 0.5 * smoothness_weight * ((u - up) ** 2).sum(-1).mean()
+        loss = model_loss(r1, q_m, frame).mean() + 0.5 * w * ((u - up) ** 2).sum(-1).mean()
         with torch.no_grad():
             q_next = plant.step(q, u)
             sq = _first_robot(pose_sq_error(r1, q_next), 0)
@@ -388,7 +384,8 @@ def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep, smoot
     u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
     sq, msq = 0.0, 0.0
     for k in range(n):
-        loss, u, q, st, s1, s2 = run(step, q, st, u_prev, q_ref[..., k + 1, :], q_ref[..., k + 2, :])
+        w = smoothness_weight if k else 0.0
+        loss, u, q, st, s1, s2 = run(lambda *a: step(*a, w), q, st, u_prev, q_ref[..., k + 1, :], q_ref[..., k + 2, :])
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
         check_finite(loss, params, stage, ep)

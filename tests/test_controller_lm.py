@@ -67,6 +67,26 @@ def test_smoothness_weight_gives_smoother_commands(robot, scaling, lap):
     assert out[0.03]["mse"] < PAPER_BOUND  # smoother, and still tracking
 
 
+@pytest.mark.parametrize("optimizer, mode", [(LM, "batched"), (functools.partial(torch.optim.Adam), "batched"),
+                                             (functools.partial(torch.optim.SGD), "per_pattern")],
+                         ids=["lm", "adam", "sgd-per-pattern"])
+def test_the_change_from_rest_is_not_penalised(robot, scaling, lap, optimizer, mode):
+    """u(0) - u_prev(0) is no change of command (u_prev(0) is the rest input): with one
+    step and a one-step loss the smoothness weight is the only difference, and changes nothing."""
+    out = []
+    for w in (0.0, 1e3):
+        ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1))
+        cfg = StageConfig(epochs=2, lr=1.0 if optimizer is LM else 1e-3, optimizer=optimizer, updates_per_epoch=1,
+                          keep_best=False, mode=mode)
+        train_controller(Members([ctrl]), None, robot, lap.q_ext, _starts(), 1, cfg, jacobian="plant",
+                         progress=False, smoothness_weight=w)
+        out.append(torch.cat([p.detach().flatten() for p in ctrl.parameters()]))
+    start = torch.cat([p.detach().flatten() for p in
+                       MLPController(scaling, generator=torch.Generator().manual_seed(1)).parameters()])
+    assert not torch.equal(out[0], start)  # it trained
+    torch.testing.assert_close(out[1], out[0], rtol=1e-12, atol=1e-12)
+
+
 def test_v_max_bounds_the_commands_by_construction_and_trains_through(robot, scaling, lap):
     ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1), v_max=1.0)
     z = torch.randn(64, 8, dtype=F64) * 100  # far outside anything seen
