@@ -23,7 +23,7 @@ class ControllerTraining:
         frame: ``exact`` gradient of eq. 32, or eq. 42/48 as printed (``literal``).
         jacobian: ``predictor`` (the paper) or ``plant`` (ablation: the true kinematics).
         horizon: H-step predictive loss through the frozen model (1: the paper's greedy loss).
-        smoothness_weight: weight of 0.5 |u(k) - u(k-1)|^2 in the loss (0: the paper's loss).
+        smoothness_weight: weight of 0.5 |du - du_ref|^2 (change of command beyond the reference's; 0: none).
         train_periods: reference periods per training rollout.
         train_robots: robots per training rollout; the first starts at q(0).
         start_noise: std of the other robots' start-pose offsets (m, m, rad).

@@ -22,7 +22,7 @@ from .identification import StageResult, pose_sq_error
 from .members import Members, call
 from .models.base import Controller, Predictor
 from .optim import StageConfig, check_finite, is_residual_optimizer, lr_at, make_optimizer
-from .robot import Unicycle, robot_frame_error
+from .robot import Unicycle, body_to_wheels, robot_frame_error
 
 __all__ = ["Rollout", "rollout", "Loop", "closed_loop", "NeuralPolicy", "train_controller", "model_loss", "FRAMES",
            "JACOBIANS"]
@@ -187,8 +187,9 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     predictions, backpropagated through the whole rollout (``q_ref`` needs
     ``n_steps + H + 1`` samples).
 
-    ``smoothness_weight`` w adds 0.5 w |u(k) - u(k-1)|^2 per step (m/s) to the loss, for
-    commands as smooth as a classical law's. With a least-squares optimiser
+    ``smoothness_weight`` w adds 0.5 w |du - du_ref|^2 per step (m/s) to the loss: the change of
+    command du = u(k) - u(k-1) beyond du_ref, the reference chords' own, which a perfect tracker
+    does not pay (the change from the rest input at a start is not counted). With a least-squares optimiser
     (:class:`~mobile_nn.lm.LevenbergMarquardt`) each update is a damped Gauss-Newton step
     on the same loss written as residuals, each robot's visited pose one sample; its
     damping floor is a trust region, since the poses were visited with the old weights.
@@ -253,33 +254,37 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
         return ro.q, ro.u_prev, ro.states, mse
 
-    def window(c, p, q_m, up, st, r_ext, moved, n=horizon):
-        """The n-step (default H) rollout of the frozen model from visited poses, the controller
-        closing the loop on the model's predictions: per step, the reference, the prediction and
-        the change of command (none at a start, ``moved`` 0: its ``up`` is the rest input)."""
+    def window(c, p, q_m, up, st, r_ext, d_ext, moved, n=horizon):
+        """The n-step (default H) rollout of the frozen model from visited poses, the controller closing
+        the loop on the model's predictions: per step, the reference, the prediction and the change of
+        command beyond the reference's, ``d_ext`` (none at a start, ``moved`` 0: ``up`` is the rest input)."""
         steps = []
         for j in range(n):
             u = c(c.features(q_m, r_ext[..., j + 1, :], r_ext[..., j + 2, :], up))
             q_m, st = _predict(p, plant, u, q_m, st)
-            steps.append((r_ext[..., j + 1, :], q_m, (u - up) * moved[..., None] if j == 0 else u - up))
+            du = u - up - d_ext[..., j, :]
+            steps.append((r_ext[..., j + 1, :], q_m, du * moved[..., None] if j == 0 else du))
             up = u
         return steps
 
-    def chunk_loss(c, p, q_m, up, st, r_ext, moved):
+    def chunk_loss(c, p, q_m, up, st, r_ext, d_ext, moved):
         """The H-step loss from the visited poses of one chunk, and the one-step model error."""
-        steps = window(c, p, q_m, up, st, r_ext, moved)
+        steps = window(c, p, q_m, up, st, r_ext, d_ext, moved)
         loss = sum(model_loss(r, qm, frame).mean() + 0.5 * smoothness_weight * (du ** 2).sum(-1).mean()
                    for r, qm, du in steps)
         return loss, pose_sq_error(steps[0][0], steps[0][1].detach()).mean()
 
-    def residual(c, p, q_m, up, r_ext, moved, *st):
+    def residual(c, p, q_m, up, r_ext, d_ext, moved, *st):
         """The same loss as residuals of one visited pose (or a batch of them), for a
         least-squares optimiser: 0.5 |r|^2 is :func:`chunk_loss`'s term."""
         w = smoothness_weight ** 0.5
-        return torch.cat([t for r, qm, du in window(c, p, q_m, up, st, r_ext, moved)
+        return torch.cat([t for r, qm, du in window(c, p, q_m, up, st, r_ext, d_ext, moved)
                           for t in ((robot_frame_error(r, qm), w * du) if w > 0 else (robot_frame_error(r, qm),))], -1)
 
     lead = 1 if controller.stacked else 0
+    dq = q_ref.diff(dim=-2)  # du_ref[..., m, :] = u_ff(m) - u_ff(m-1), u_ff: the reference chords' wheel speeds
+    u_ff = body_to_wheels(torch.stack((dq[..., 0].hypot(dq[..., 1]), dq[..., 2]), -1) / plant.Ts, plant.L)
+    du_ref = torch.cat((torch.zeros_like(u_ff[..., :1, :]), u_ff.diff(dim=-2)), -2)
 
     def samples(x: torch.Tensor, core: int) -> torch.Tensor:
         """Robots and steps flattened into one axis of samples (behind the member axis)."""
@@ -313,23 +318,24 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                 for idx in chunks:
                     # r_ext[..., j, :] = q_r(k + j) for the chunk's steps k, j = 0..H+1
                     r_ext = torch.stack([q_ref[..., idx + j, :] for j in range(horizon + 2)], -2)
+                    d_ext = torch.stack([du_ref[..., idx + j, :] for j in range(horizon)], -2)
                     st = tuple(s[..., idx, :] for s in states)
                     q_i, up_i = q[..., idx, :], u_prev[..., idx, :]
                     moved = (idx > 0).to(q.dtype).expand(q_i.shape[:-1])
                     if least_squares:
                         with torch.no_grad():  # the one-step model error at the weights before the step
-                            model_sq = model_sq + run(chunk_loss, q_i, up_i, st, r_ext, moved)[1] * len(idx)
+                            model_sq = model_sq + run(chunk_loss, q_i, up_i, st, r_ext, d_ext, moved)[1] * len(idx)
                         # one reference window per sample: the shared reference broadcast over the robots
-                        r_all = r_ext.reshape(r_ext.shape[:lead] + (1,) * (q_i.dim() - r_ext.dim() + 1)
-                                              + r_ext.shape[lead:]).expand(q_i.shape[:-1] + r_ext.shape[-2:])
-                        opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(r_all, 2),
-                                 samples(moved, 0), *(samples(x, 1) for x in st), frozen=through)
+                        per = [x.reshape(x.shape[:lead] + (1,) * (q_i.dim() - x.dim() + 1) + x.shape[lead:])
+                               .expand(q_i.shape[:-1] + x.shape[-2:]) for x in (r_ext, d_ext)]
+                        opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(per[0], 2),
+                                 samples(per[1], 2), samples(moved, 0), *(samples(x, 1) for x in st), frozen=through)
                         continue
                     first = []  # the one-step model error at the chunk's weights before the step
 
                     def closure():
                         opt.zero_grad(set_to_none=True)
-                        loss, msq = run(chunk_loss, q_i, up_i, st, r_ext, moved)
+                        loss, msq = run(chunk_loss, q_i, up_i, st, r_ext, d_ext, moved)
                         loss.sum().backward()  # members share no weights: each gets its own gradient
                         check_finite(loss, params, stage, ep)
                         first.append(msq)
@@ -341,7 +347,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             before = list(stopped)
             with controller.holding(before):
                 mse, model_mse = _online_epoch(run, plant, q_ref, q0, n_steps, opt, frame, params, stage, ep,
-                                               smoothness_weight)
+                                               smoothness_weight, du_ref)
             mse, model_mse = controller.per_member(mse), controller.per_member(model_mse)
             active = [not s for s in before]
             res.record(mse, ep, controller, cfg.keep_best, stage, active=active)
@@ -365,14 +371,14 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     return res
 
 
-def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep, smoothness_weight=0.0):
+def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep, smoothness_weight, du_ref):
     """The paper's rule: a gradient step after every control step, then the plant moves.
     Returns the first robot's tracking and model MSE over the epoch."""
 
-    def step(c, p, q, st, up, r1, r2, w):  # w = 0 at k = 0: the rest input is no command
+    def step(c, p, q, st, up, r1, r2, d, w):  # w = 0 at k = 0: the rest input is no command
         u = c(c.features(q, r1, r2, up))
         q_m, st = _predict(p, plant, u, q, st)
-        loss = model_loss(r1, q_m, frame).mean() + 0.5 * w * ((u - up) ** 2).sum(-1).mean()
+        loss = model_loss(r1, q_m, frame).mean() + 0.5 * w * ((u - up - d) ** 2).sum(-1).mean()
         with torch.no_grad():
             q_next = plant.step(q, u)
             sq = _first_robot(pose_sq_error(r1, q_next), 0)
@@ -384,13 +390,12 @@ def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep, smoot
     u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
     sq, msq = 0.0, 0.0
     for k in range(n):
-        w = smoothness_weight if k else 0.0
-        loss, u, q, st, s1, s2 = run(lambda *a: step(*a, w), q, st, u_prev, q_ref[..., k + 1, :], q_ref[..., k + 2, :])
+        loss, u, q, st, s1, s2 = run(lambda *a: step(*a, smoothness_weight if k else 0.0), q, st, u_prev,
+                                     q_ref[..., k + 1, :], q_ref[..., k + 2, :], du_ref[..., k, :])
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
         check_finite(loss, params, stage, ep)
         opt.step()
-        st = tuple(s.detach() for s in st)
-        q, u_prev = q.detach(), u.detach()
+        st, q, u_prev = tuple(s.detach() for s in st), q.detach(), u.detach()
         sq, msq = sq + s1, msq + s2
     return sq / n, msq / n

@@ -167,8 +167,7 @@ def write_summary(sweep_dir: str | Path, rows: list[dict], objective: str = DEFA
 class SweepSummary(Callback):
     """Hydra callback: at the end of a multirun, write ``summary.json`` and ``summary.md``
     (every job with its objective and ``metrics``, best first) into the sweep directory and
-    print the best job; Optuna's info messages stay off the console unless ``hydra.verbose``.
-    """
+    print the best job; Optuna's info messages stay off the console unless ``hydra.verbose``."""
 
     def __init__(self, metrics: Iterable[str] = SUMMARY_METRICS) -> None:
         self.metrics = tuple(metrics)

@@ -59,12 +59,12 @@ def test_least_squares_reaches_the_paper_bound_in_a_few_epochs(robot, scaling, l
 
 def test_smoothness_weight_gives_smoother_commands(robot, scaling, lap):
     out = {}
-    for w in (0.0, 0.03):
+    for w in (0.0, 0.01):
         ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1))
         _train(ctrl, robot, lap, _starts(), epochs=10, horizon=3, smoothness_weight=w)
         out[w] = _metrics(ctrl, robot, lap, _starts())[0]
-    assert out[0.03]["control_smoothness"] < out[0.0]["control_smoothness"], out
-    assert out[0.03]["mse"] < PAPER_BOUND  # smoother, and still tracking
+    assert out[0.01]["control_smoothness"] < out[0.0]["control_smoothness"], out
+    assert out[0.01]["mse"] < PAPER_BOUND  # smoother, and still tracking
 
 
 @pytest.mark.parametrize("optimizer, mode", [(LM, "batched"), (functools.partial(torch.optim.Adam), "batched"),

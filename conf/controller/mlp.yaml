@@ -25,7 +25,7 @@ updates_per_epoch: 1
 frame: exact               # exact | literal (eq. 42/48 as printed)
 jacobian: predictor        # predictor (the paper) | plant (ablation: true kinematics); or jacobian=plant
 horizon: 5                 # H-step predictive loss through the frozen model (1 = the paper's greedy loss)
-smoothness_weight: 0.003   # weight of 0.5 |u(k) - u(k-1)|^2 (m/s) in the loss (0 = the paper's loss)
+smoothness_weight: 0.005   # weight of 0.5 |du - du_ref|^2 (m/s): the change of command beyond the reference's own (0 = the paper's loss)
 train_periods: 1
 train_robots: 8            # robots per training rollout; the first starts at q(0)
 start_noise: [0.1, 0.1, 0.3]  # std of the other robots' start-pose offsets (m, m, rad)

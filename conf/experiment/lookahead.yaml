@@ -10,3 +10,4 @@ dtype: float64
 controller:
   horizon: 8
   epochs: 90
+  smoothness_weight: 0.003   # the default's 0.005: 1.04e-4 at smoothness 0.041 (seeds 0-2)

@@ -349,8 +349,7 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
     Attributes: ``pose`` (3,) the TRUE pose, ``measured_pose`` (3,) what the controller
     should see, ``k`` sample, ``reference`` (sampled), ``scenario``, ``true_plant``. ``info``
     holds ``k``, ``t`` (s), ``pose``, ``measured_pose``, ``reference_pose`` q_r(k) and, after
-    a step, ``command`` (the clipped action in m/s) and ``applied`` (what the plant integrated).
-    """
+    a step, ``command`` (the clipped action in m/s) and ``applied`` (what the plant integrated)."""
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10}
 
