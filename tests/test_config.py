@@ -83,6 +83,15 @@ def test_default_composition():
     assert cfg.seed == 0 and cfg.dtype == "float32"
 
 
+def test_smooth_experiment_is_lookahead_with_its_own_weight():
+    look, smooth, default = _compose("experiment=lookahead"), _compose("experiment=smooth"), _compose()
+    for key in ("horizon", "epochs"):
+        assert smooth.controller[key] == look.controller[key] != default.controller[key]
+    assert smooth.dtype == look.dtype == "float64"
+    assert smooth.controller.smoothness_weight > look.controller.smoothness_weight
+    validate(smooth)
+
+
 def test_paper_experiment():
     cfg = _compose("experiment=paper")
     sp, par = cfg.identification.series_parallel, cfg.identification.parallel

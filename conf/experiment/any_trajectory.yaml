@@ -15,3 +15,6 @@ controller:
   # and on mixed references that pick (4 starts, 3 epochs each, 5-step loss) was worse on the
   # other shapes (circle 3.7 mm and rounded square 4.8 mm, against 1.6 and 2.1 mm from the run's own draw)
   restarts: 1
+  # the default's 0.005: lemniscate 1.80e-4, circle 2.0 mm, rounded square 1.5, figure-8 3.1,
+  # offset starts 3.5 (against 1.58e-4, 1.9, 1.8, 2.8 and 3.4 mm at 0.003; seeds 0-2)
+  smoothness_weight: 0.003
