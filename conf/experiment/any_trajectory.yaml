@@ -9,7 +9,7 @@ defaults:
 # rounded square 2.1, figure-8 3.7, offset starts 4.9, lemniscate 2.0e-4)
 dtype: float64
 controller:
-  epochs: 120
+  epochs: 240   # best epoch still the last at 240: lemniscate 1.28e-4, offset starts 2.8 mm, against 1.58e-4 and 3.4 mm at 120
   horizon: 8   # an 8-step lookahead: rounded square 1.8 mm and offset starts 3.6 mm, against 2.1 and 4.8 mm at 5 steps
   # one start: the restarts pick by the first training robot's tracking, the lemniscate's,
   # and on mixed references that pick (4 starts, 3 epochs each, 5-step loss) was worse on the
