@@ -126,12 +126,14 @@ def test_checkpoints_rebuild_the_models(smoke_run, rollout):
     load_into(pred, pp)
     robot = Unicycle(L=float(rollout["L"]), Ts=float(rollout["Ts"]))
     N = rollout["u"].shape[0]
-    ref = Lemniscate().reference(N, robot.Ts)
-    assert np.allclose(ref.q.numpy(), rollout["q_ref"], atol=1e-12)
+    dtype = torch.as_tensor(rollout["u"]).dtype  # replayed in the run's own dtype
+    ref = Lemniscate().reference(N, robot.Ts, dtype=dtype)
+    assert np.allclose(ref.q.numpy(), rollout["q_ref"], rtol=0, atol=dtype_tol(ref.q, 1e-12, 1e-6))
+    tol = dtype_tol(rollout["u"], 1e-10, 1e-5)
     with torch.no_grad():
-        ro = control.rollout(ctrl, robot, ref.q_ext, torch.as_tensor(rollout["q"][0]), ref.n_steps)
-    assert np.allclose(ro.u.numpy(), rollout["u"], atol=1e-10)
-    assert np.allclose(ro.q.numpy(), rollout["q"], atol=1e-10)
+        ro = control.rollout(ctrl.to(dtype), robot, ref.q_ext, torch.as_tensor(rollout["q"][0]), ref.n_steps)
+    assert np.allclose(ro.u.numpy(), rollout["u"], rtol=0, atol=tol)
+    assert np.allclose(ro.q.numpy(), rollout["q"], rtol=0, atol=tol)
 
 
 def test_figures(smoke_run):
