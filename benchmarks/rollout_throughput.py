@@ -2,7 +2,7 @@
 unicycle), no gradients, R robots over N steps, in robot-steps per second.
 
     python benchmarks/rollout_throughput.py [--robots 16384] [--steps 100] [--repeats 5]
-                                            [--threads 1] [--quick] [--out <json>]
+                                            [--threads 1] [--quick] [--profile] [--out <json>]
 
 Sides, interleaved in one process (one warm-up each, then --repeats alternating runs),
 both :func:`mobile_nn.control.rollout`, the closed loop that training, evaluation and
@@ -13,6 +13,8 @@ populations run, under inference mode, with the predictor beside each robot:
 Models: the default config's predictor and controller at their seed-0 initial weights (the
 throughput does not depend on the weight values); the lemniscate reference; start poses
 spread around q(0). value = the faster side's robot-steps/s; target >= 20e6.
+--profile: also print the top ops of one float32 rollout under torch.profiler (where the
+time goes), and record them as "profile" in the JSON.
 """
 from __future__ import annotations
 
@@ -68,6 +70,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--profile", action="store_true")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     import copy
@@ -101,6 +104,17 @@ def main(argv=None) -> dict:
            "max_abs_diff_float32_vs_float64": err, "quick": a.quick,
            "command": "python benchmarks/rollout_throughput.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": info}
+    if a.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            sides["float32"]()
+        ops = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:8]
+        total = sum(e.self_cpu_time_total for e in prof.key_averages())
+        res["profile"] = [{"op": e.key, "calls": e.count, "self_share": e.self_cpu_time_total / total,
+                           "self_us_per_call": e.self_cpu_time_total / e.count} for e in ops]
+        print(table([(o["op"], str(o["calls"]), f"{100 * o['self_share']:.1f} %", f"{o['self_us_per_call']:.0f}")
+                     for o in res["profile"]], ("op (float32 rollout)", "calls", "self CPU", "us/call")))
     path = write_result("rollout_throughput", res, a.out)
     print(table([(k, f"{median(raw[k]) * 1e3:.1f}", f"{thr[k] / 1e6:.2f}") for k in sides],
                 ("side", "median ms", "M robot-steps/s")))

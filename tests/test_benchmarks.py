@@ -13,6 +13,8 @@ from _common import NUMPY_REF  # noqa: E402  (where the benchmarks look for the 
 
 #: benchmarks whose baseline is the NumPy reference, which lives outside this repository
 NEEDS_REF = {"time_to_target"}
+#: extra flags of a benchmark's smoke run, and the JSON key each must add
+EXTRA = {"rollout_throughput": (["--profile"], "profile")}
 
 
 @pytest.mark.parametrize("name", BENCH)
@@ -21,7 +23,8 @@ def test_benchmark_smoke(name, tmp_path):
         pytest.skip(f"{name} times the NumPy reference, which is not part of this repository: set "
                     f"MOBILE_NN_NUMPY_REF to its numpy_ref.py" + (f" ({NUMPY_REF} is absent)" if NUMPY_REF else ""))
     out = tmp_path / f"{name}.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out)],
+    flags, key = EXTRA.get(name, ([], None))
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / f"{name}.py"), "--quick", *flags, "--out", str(out)],
                        cwd=REPO, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     d = json.loads(out.read_text())
@@ -30,6 +33,8 @@ def test_benchmark_smoke(name, tmp_path):
     assert isinstance(d["meets"], bool)
     assert any(k.startswith("raw") for k in d)
     assert d["machine"]["nproc"] >= 1 and "loadavg_start" in d["machine"]
+    if key is not None:
+        assert d[key] and all(0 <= o["self_share"] <= 1 for o in d[key]), d[key]
 
 
 def test_stop_at_mse_validation():
