@@ -109,8 +109,9 @@ def main(argv=None) -> dict:
 
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             sides["float32"]()
-        ops = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:8]
-        total = sum(e.self_cpu_time_total for e in prof.key_averages())
+        events = prof.key_averages()
+        total = sum(e.self_cpu_time_total for e in events)
+        ops = sorted(events, key=lambda e: -e.self_cpu_time_total)[:8]
         res["profile"] = [{"op": e.key, "calls": e.count, "self_share": e.self_cpu_time_total / total,
                            "self_us_per_call": e.self_cpu_time_total / e.count} for e in ops]
         print(table([(o["op"], str(o["calls"]), f"{100 * o['self_share']:.1f} %", f"{o['self_us_per_call']:.0f}")

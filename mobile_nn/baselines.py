@@ -73,8 +73,7 @@ class Kanayama(TrackingController):
         self.L = number(p + "L", L, 0, strict=True, error=c)
         self.v_max = number(p + "v_max", v_max, 0, strict=True, none=True, error=c)
         if target not in KANAYAMA_TARGETS:
-            raise ConfigError(f"controller.tracker.target must be one of {KANAYAMA_TARGETS}, "
-                              f"got {target!r}")
+            raise ConfigError(f"controller.tracker.target must be one of {KANAYAMA_TARGETS}, got {target!r}")
         self.target = target
         if name is not None:
             self.name = name

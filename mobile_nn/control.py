@@ -22,7 +22,7 @@ from .identification import StageResult, pose_sq_error
 from .members import Members, call
 from .models.base import Controller, Predictor
 from .optim import StageConfig, check_finite, is_residual_optimizer, lr_at, make_optimizer
-from .robot import Unicycle, body_to_wheels, robot_frame_error
+from .robot import Unicycle, body_to_wheels, chord_speeds, robot_frame_error
 
 __all__ = ["Rollout", "rollout", "Loop", "closed_loop", "NeuralPolicy", "train_controller", "model_loss", "FRAMES",
            "JACOBIANS"]
@@ -56,8 +56,7 @@ class NeuralPolicy:
         controller: the controller (any :class:`~mobile_nn.models.base.Controller`).
         q_ref: reference poses q_r(0), q_r(1), ... (..., >= N + 2, 3).
         q0: the start pose(s) (..., 3): the robot is at rest before k = 0.
-        predictor: run beside the robot (its predictions and states are kept per step
-            when ``record``).
+        predictor: run beside the robot (its predictions and states are kept per step when ``record``).
         record: keep every step's previous command, predictions and states."""
 
     def __init__(self, controller: Controller, q_ref: torch.Tensor, q0: torch.Tensor,
@@ -204,8 +203,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         controller: the controller, or a population of them (trained in place).
         predictor: the frozen predictor(s), paired with the controllers; None with
             ``jacobian='plant'``.
-        q_ref, q0: reference poses and start poses (a population's with the member
-            dimension in front)."""
+        q_ref, q0: reference poses and start poses (a population's with the member dimension in front)."""
     if frame not in FRAMES:
         raise ValueError(f"controller.frame must be one of {FRAMES}, got {frame!r}")
     if jacobian not in JACOBIANS:
@@ -282,8 +280,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                           for t in ((robot_frame_error(r, qm), w * du) if w > 0 else (robot_frame_error(r, qm),))], -1)
 
     lead = 1 if controller.stacked else 0
-    dq = q_ref.diff(dim=-2)  # du_ref[..., m, :] = u_ff(m) - u_ff(m-1), u_ff: the reference chords' wheel speeds
-    u_ff = body_to_wheels(torch.stack((dq[..., 0].hypot(dq[..., 1]), dq[..., 2]), -1) / plant.Ts, plant.L)
+    u_ff = body_to_wheels(chord_speeds(q_ref, plant.Ts), plant.L)  # du_ref[..., m, :] = u_ff(m) - u_ff(m-1)
     du_ref = torch.cat((torch.zeros_like(u_ff[..., :1, :]), u_ff.diff(dim=-2)), -2)
 
     def samples(x: torch.Tensor, core: int) -> torch.Tensor:
@@ -326,10 +323,10 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                         with torch.no_grad():  # the one-step model error at the weights before the step
                             model_sq = model_sq + run(chunk_loss, q_i, up_i, st, r_ext, d_ext, moved)[1] * len(idx)
                         # one reference window per sample: the shared reference broadcast over the robots
-                        per = [x.reshape(x.shape[:lead] + (1,) * (q_i.dim() - x.dim() + 1) + x.shape[lead:])
-                               .expand(q_i.shape[:-1] + x.shape[-2:]) for x in (r_ext, d_ext)]
-                        opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(per[0], 2),
-                                 samples(per[1], 2), samples(moved, 0), *(samples(x, 1) for x in st), frozen=through)
+                        r_all, d_all = [x.reshape(x.shape[:lead] + (1,) * (q_i.dim() - x.dim() + 1) + x.shape[lead:])
+                                        .expand(q_i.shape[:-1] + x.shape[-2:]) for x in (r_ext, d_ext)]
+                        opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(r_all, 2),
+                                 samples(d_all, 2), samples(moved, 0), *(samples(x, 1) for x in st), frozen=through)
                         continue
                     first = []  # the one-step model error at the chunk's weights before the step
 

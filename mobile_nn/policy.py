@@ -52,8 +52,7 @@ EXPORT_VERSION = 1
 # ---------------------------------------------------------------------------- building
 def _load_model(path: Path, kind: str):
     """The model in checkpoint ``path``, rebuilt by :func:`mobile_nn.models.from_checkpoint`,
-    of the one kind the step API and the exporters know (they use the Elman context state
-    directly)."""
+    of the one kind the step API and the exporters know (they use the Elman context state directly)."""
     payload = load_checkpoint(path)
     got = (payload.get("metadata") or {}).get("kind")
     if got != kind:

@@ -12,7 +12,7 @@ import torch
 
 from .checks import number
 
-__all__ = ["Unicycle", "wheels_to_body", "body_to_wheels", "accessibility_matrix",
+__all__ = ["Unicycle", "wheels_to_body", "body_to_wheels", "chord_speeds", "accessibility_matrix",
            "nonholonomic_residual", "wrap_angle", "robot_frame_error"]
 
 
@@ -26,6 +26,12 @@ def body_to_wheels(vw: torch.Tensor, L: float) -> torch.Tensor:
     """Inverse of eq. 2-3: (v, omega) (..., 2) -> (V_R, V_L) (..., 2)."""
     v, w = vw[..., 0], vw[..., 1]
     return torch.stack((v + 0.5 * L * w, v - 0.5 * L * w), dim=-1)
+
+
+def chord_speeds(q: torch.Tensor, Ts: float) -> torch.Tensor:
+    """(v, omega) (..., M-1, 2) along the chords of poses q (..., M, 3) (unwrapped headings)."""
+    dq = q.diff(dim=-2)
+    return torch.stack((dq[..., 0].hypot(dq[..., 1]), dq[..., 2]), dim=-1) / Ts
 
 
 TWO_PI = 2.0 * math.pi

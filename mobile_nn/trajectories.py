@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from .checks import is_int, is_list, is_real, reals
+from .robot import chord_speeds
 
 __all__ = ["Reference", "Trajectory", "Lemniscate", "Circle", "Figure8", "Sinusoid", "Line", "RoundedSquare",
            "Waypoints", "Mixed", "register", "get", "names", "TRAJECTORIES"]
@@ -138,12 +139,10 @@ class Trajectory:
         # theta_r(k) from chord k -> k+1 (forward) or k-1 -> k (backward)
         th = heading[1:] if self.difference == "forward" else heading[:-1]
         q = np.stack((x[1:-1], y[1:-1], th[: len(x) - 2]), axis=1)
-        dq = np.diff(q, axis=0)
-        v = np.hypot(dq[:, 0], dq[:, 1]) / Ts
-        omega = dq[:, 2] / Ts
+        vw = chord_speeds(torch.as_tensor(q), Ts).T  # in float64, then cast like the poses
         t = np.arange(n_steps + 1) * Ts
         as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
-        return Reference(t=as_t(t), q_ext=as_t(q), v=as_t(v), omega=as_t(omega), Ts=Ts,
+        return Reference(t=as_t(t), q_ext=as_t(q), v=as_t(vw[0]), omega=as_t(vw[1]), Ts=Ts,
                          period_steps=int(round(self.period / Ts)))
 
 

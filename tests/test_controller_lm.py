@@ -6,6 +6,7 @@ import functools
 
 import pytest
 import torch
+from torch.nn.utils import parameters_to_vector
 from hydra import compose, initialize_config_dir
 
 from _util import REPO
@@ -80,9 +81,8 @@ def test_the_change_from_rest_is_not_penalised(robot, scaling, lap, optimizer, m
                           keep_best=False, mode=mode)
         train_controller(Members([ctrl]), None, robot, lap.q_ext, _starts(), 1, cfg, jacobian="plant",
                          progress=False, smoothness_weight=w)
-        out.append(torch.cat([p.detach().flatten() for p in ctrl.parameters()]))
-    start = torch.cat([p.detach().flatten() for p in
-                       MLPController(scaling, generator=torch.Generator().manual_seed(1)).parameters()])
+        out.append(parameters_to_vector(ctrl.parameters()).detach())
+    start = parameters_to_vector(MLPController(scaling, generator=torch.Generator().manual_seed(1)).parameters())
     assert not torch.equal(out[0], start)  # it trained
     torch.testing.assert_close(out[1], out[0], rtol=1e-12, atol=1e-12)
 
