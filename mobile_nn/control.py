@@ -19,6 +19,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .identification import StageResult, pose_sq_error
+from .layout import stack_steps, zeros
 from .members import Members, call
 from .models.base import Controller, Predictor
 from .optim import StageConfig, check_finite, is_residual_optimizer, lr_at, make_optimizer
@@ -62,7 +63,7 @@ class NeuralPolicy:
     def __init__(self, controller: Controller, q_ref: torch.Tensor, q0: torch.Tensor,
                  predictor: Predictor | None = None, record: bool = False):
         self.controller, self.q_ref, self.predictor, self.record = controller, q_ref, predictor, record
-        self.u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
+        self.u_prev = zeros(q0, q0.shape[:-1], 2)
         self.state = () if predictor is None else predictor.initial_state(q0.shape[:-1])
         self.last: tuple = ()  # (q(k), u(k-1), predictor state) of the latest step
         self.u_prevs, self.q_ms, self.states = [], [], []
@@ -113,7 +114,7 @@ def closed_loop(policy: Callable[[int, torch.Tensor], torch.Tensor], plant, q0: 
         observe: ``observe(k, q_measured, command, q_measured_next)`` after each step.
         progress: a tqdm description, or None for no bar.
     Autograd records the loop or not, as the caller's context says."""
-    q = q0
+    q = q0 if q0.dim() < 2 else q0.mT.contiguous().mT  # feature-major, as the models keep it (mobile_nn.layout)
     q_meas = q if measure is None else measure(q)
     qs, qms, us, ucs = [q], [q_meas], [], []
     for k in tqdm(range(n_steps), desc=progress, disable=progress is None, leave=False):
@@ -128,10 +129,9 @@ def closed_loop(policy: Callable[[int, torch.Tensor], torch.Tensor], plant, q0: 
         qms.append(q_meas)
         us.append(u)
         ucs.append(u_cmd)
-    q_all = torch.stack(qs, -2)
-    u_all = torch.stack(us, -2)
-    return Loop(q_all, q_all if measure is None else torch.stack(qms, -2), u_all,
-                u_all if apply is None else torch.stack(ucs, -2))
+    q_all, u_all = stack_steps(qs), stack_steps(us)
+    return Loop(q_all, q_all if measure is None else stack_steps(qms), u_all,
+                u_all if apply is None else stack_steps(ucs))
 
 
 def rollout(controller: Controller, plant, q_ref: torch.Tensor, q0: torch.Tensor, n_steps: int,
@@ -141,9 +141,8 @@ def rollout(controller: Controller, plant, q_ref: torch.Tensor, q0: torch.Tensor
     each robot its own), with ``predictor`` beside the robot if given."""
     pol = NeuralPolicy(controller, q_ref, q0, predictor, record=True)
     loop = closed_loop(pol, plant, q0, n_steps)
-    stack = lambda xs: torch.stack(xs, -2)  # noqa: E731
-    return Rollout(loop.q, loop.u, stack(pol.u_prevs), stack(pol.q_ms) if pol.q_ms else None,
-                   tuple(stack(list(s)) for s in zip(*pol.states)))
+    return Rollout(loop.q, loop.u, stack_steps(pol.u_prevs), stack_steps(pol.q_ms) if pol.q_ms else None,
+                   tuple(stack_steps(list(s)) for s in zip(*pol.states)))
 
 
 def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> torch.Tensor:

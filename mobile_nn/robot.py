@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 
 from .checks import number
+from .layout import stack_features
 
 __all__ = ["Unicycle", "wheels_to_body", "body_to_wheels", "chord_speeds", "accessibility_matrix",
            "nonholonomic_residual", "wrap_angle", "robot_frame_error"]
@@ -19,13 +20,13 @@ __all__ = ["Unicycle", "wheels_to_body", "body_to_wheels", "chord_speeds", "acce
 def wheels_to_body(u: torch.Tensor, L: float) -> torch.Tensor:
     """Eq. 2-3: wheel speeds (..., 2) -> (linear v, angular omega) (..., 2)."""
     vr, vl = u[..., 0], u[..., 1]
-    return torch.stack(((vr + vl) / 2.0, (vr - vl) / L), dim=-1)
+    return stack_features(((vr + vl) / 2.0, (vr - vl) / L))
 
 
 def body_to_wheels(vw: torch.Tensor, L: float) -> torch.Tensor:
     """Inverse of eq. 2-3: (v, omega) (..., 2) -> (V_R, V_L) (..., 2)."""
     v, w = vw[..., 0], vw[..., 1]
-    return torch.stack((v + 0.5 * L * w, v - 0.5 * L * w), dim=-1)
+    return stack_features((v + 0.5 * L * w, v - 0.5 * L * w))
 
 
 def chord_speeds(q: torch.Tensor, Ts: float) -> torch.Tensor:
@@ -57,7 +58,7 @@ def robot_frame_error(q_ref: torch.Tensor, q: torch.Tensor, wrap: bool = True) -
     c, s = torch.cos(q[..., 2]), torch.sin(q[..., 2])
     if wrap:
         dth = wrap_angle(dth)
-    return torch.stack((c * dx + s * dy, -s * dx + c * dy, dth), dim=-1)
+    return stack_features((c * dx + s * dy, -s * dx + c * dy, dth))
 
 
 def nonholonomic_residual(q: torch.Tensor, q_dot: torch.Tensor) -> torch.Tensor:
@@ -93,7 +94,7 @@ class Unicycle:
         """Eq. 4: qdot (..., 3) for pose (..., 3) and wheel speeds (..., 2)."""
         vw = wheels_to_body(u, self.L)
         v, w, th = torch.broadcast_tensors(vw[..., 0], vw[..., 1], q[..., 2])
-        return torch.stack((v * torch.cos(th), v * torch.sin(th), w), dim=-1)
+        return stack_features((v * torch.cos(th), v * torch.sin(th), w))
 
     def step(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One sample: q(k+1) = q(k) + Ts * qdot(q(k), u(k)); differentiable in q and u."""

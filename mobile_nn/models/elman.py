@@ -6,6 +6,7 @@ from typing import Sequence
 
 import torch
 
+from ..layout import cat_features, linear, zeros
 from ..scaling import Scaling
 from .base import Predictor, State, check_predictor_args, get_activation, register_scaling, uniform_
 
@@ -21,7 +22,7 @@ def pose_features(q: torch.Tensor, qc: torch.Tensor, qs: torch.Tensor, kind: str
     if kind == "pose":
         return (q - qc) / qs
     xy = (q[..., :2] - qc[:2]) / qs[:2]
-    return torch.cat((xy, torch.cos(q[..., 2:3]), torch.sin(q[..., 2:3])), dim=-1)
+    return cat_features((xy, torch.cos(q[..., 2:3]), torch.sin(q[..., 2:3])))
 
 
 class ModifiedElman(Predictor):
@@ -92,12 +93,12 @@ class ModifiedElman(Predictor):
         return self.beta / (1.0 - self.alpha)
 
     def initial_state(self, batch_shape):
-        z = self.VC.new_zeros(tuple(batch_shape) + (self.hidden,))
+        z = zeros(self.VC, batch_shape, self.hidden)
         return (z, z)
 
     def inputs(self, u: torch.Tensor, q_in: torch.Tensor) -> torch.Tensor:
         un = (u - self.u_centre) / self.u_scale
-        return torch.cat((un, pose_features(q_in, self.q_centre, self.q_scale, self.features_kind)), dim=-1)
+        return cat_features((un, pose_features(q_in, self.q_centre, self.q_scale, self.features_kind)))
 
     def decode(self, O: torch.Tensor, q_in: torch.Tensor) -> torch.Tensor:
         if self.target == "increment":
@@ -107,9 +108,9 @@ class ModifiedElman(Predictor):
     def step(self, u, q_in, state: State):
         hco_prev, h_prev = state
         hco = self.alpha * hco_prev + self.beta * h_prev
-        net = self.inputs(u, q_in) @ self.VH.mT + hco @ self.VC.mT - self.Vb
+        net = linear(self.inputs(u, q_in), self.VH) + linear(hco, self.VC) - self.Vb
         h = self.act(net)
-        O = h @ self.W.mT - self.Wb
+        O = linear(h, self.W) - self.Wb
         return self.decode(O, q_in), (hco, h)
 
     def metadata(self):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 
 from ..checks import number
+from ..layout import cat_features, linear
 from ..robot import wrap_angle
 from ..scaling import Scaling
 from .base import Controller, get_activation, register_scaling, uniform_
@@ -31,12 +32,12 @@ def error_features(q: torch.Tensor, q_ref1: torch.Tensor, dref: torch.Tensor, un
     th = q[..., 2:3]
     c, s = torch.cos(th), torch.sin(th)
     d1 = q_ref1 - q
-    d = torch.cat((d1, dref.expand_as(d1)), dim=-1)
-    x, y, t = d[..., 0::3], d[..., 1::3], d[..., 2::3]
-    t1 = t[..., :1]
-    t = torch.cat((wrap_angle(t1), t[..., 1:]), dim=-1)
-    e = torch.stack((c * x + s * y, c * y - s * x, t), dim=-1).flatten(-2)
-    return torch.cat((e / d_scale2, un), dim=-1)
+    d2 = dref.expand_as(d1)
+    d = cat_features((d1, d2))
+    x, y = d[..., 0::3], d[..., 1::3]
+    ex, ey = c * x + s * y, c * y - s * x  # both rotations at once
+    e = cat_features((ex[..., :1], ey[..., :1], wrap_angle(d1[..., 2:]), ex[..., 1:], ey[..., 1:], d2[..., 2:]))
+    return cat_features((e / d_scale2, un))
 
 
 class MLPController(Controller):
@@ -82,13 +83,13 @@ class MLPController(Controller):
         un = (u_prev - self.u_centre) / self.u_scale
         if self.inputs_kind == "paper":
             qc, qs = self.q_centre, self.q_scale
-            return torch.cat((pose_features(q_ref1, qc, qs, "pose").expand_as(q), pose_features(q, qc, qs, "pose"),
-                              un), dim=-1)
+            return cat_features((pose_features(q_ref1, qc, qs, "pose").expand_as(q), pose_features(q, qc, qs, "pose"),
+                                 un))
         return error_features(q, q_ref1, q_ref2 - q_ref1, un, self.d_scale2)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        hc = self.act(z @ self.V.mT - self.Vb)
-        uff = hc @ self.W.mT - self.Wb
+        hc = self.act(linear(z, self.V) - self.Vb)
+        uff = linear(hc, self.W) - self.Wb
         u = self.u_centre + self.u_scale * uff
         return u if self.v_max is None else self.v_max * torch.tanh(u / self.v_max)
 

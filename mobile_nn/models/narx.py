@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+from ..layout import cat_features, linear
 from ..scaling import Scaling
 from .base import Predictor, check_predictor_args, get_activation, register_scaling, uniform_
 from .elman import FEATURES, pose_features
@@ -47,9 +48,9 @@ class NARXPredictor(Predictor):
         upn = (u_prev - self.u_centre) / self.u_scale
         feats = pose_features(q_in, self.q_centre, self.q_scale, self.features_kind)
         shape = torch.broadcast_shapes(un.shape[:-1], upn.shape[:-1], feats.shape[:-1], dq.shape[:-1])
-        g = torch.cat([x.expand(shape + x.shape[-1:]) for x in (un, upn, feats, dq)], dim=-1)
-        h = self.act(g @ self.V.mT - self.Vb)
-        return q_in + self.d_scale * (h @ self.W.mT - self.Wb), (u.expand(shape + (2,)), q_in.expand(shape + (3,)))
+        g = cat_features([x.expand(shape + x.shape[-1:]) for x in (un, upn, feats, dq)])
+        h = self.act(linear(g, self.V) - self.Vb)
+        return q_in + self.d_scale * (linear(h, self.W) - self.Wb), (u.expand(shape + (2,)), q_in.expand(shape + (3,)))
 
     def metadata(self):
         return {"kind": "narx", "name": self.name, "hidden": self.hidden, "features": self.features_kind,
