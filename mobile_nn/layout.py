@@ -3,10 +3,10 @@
 Tensors keep their features on the last dimension, (..., robots, features), but the
 closed loop runs fastest when each feature's values for all robots sit together in
 memory: an elementwise op with a per-feature parameter then runs over one long row per
-feature, instead of over a row of 2-11 features per robot (4-6x slower on one core for
-16384 robots). Elementwise ops keep their inputs' layout; concatenation, stacking and
-matrix products do not, so the models and the robot build their features through these.
-On a single pose (no robot axis) they are the plain ops."""
+feature, instead of over a short row of 2-11 features per robot (what that is worth:
+``benchmarks/rollout_throughput.py``). Elementwise ops keep their inputs' layout;
+concatenation, stacking and matrix products do not, so the models and the robot build
+their features through these. On a single pose (no robot axis) they are the plain ops."""
 from __future__ import annotations
 
 from typing import Sequence
