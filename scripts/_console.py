@@ -15,11 +15,13 @@ import json
 import logging
 import math
 import os
+import platform
 import statistics
+import sys
 import warnings
 from pathlib import Path
 
-__all__ = ["hold_import_logs", "quiet_console", "job_line", "train_summary", "evaluate_summary", "compare_summary"]
+__all__ = ["reuse_freed_memory", "hold_import_logs", "quiet_console", "job_line", "train_summary", "evaluate_summary", "compare_summary"]
 
 #: loggers whose records stay on the console (the project's own and Hydra's)
 OWN_LOGGERS = ("mobile_nn", "__main__", "hydra")
@@ -35,6 +37,29 @@ if _HERE not in os.environ.get("PYTHONPATH", "").split(os.pathsep):
 # main process and in every worker (which imports this module to unpickle the task function).
 warnings.filterwarnings("ignore", message=r"\s*'hydra/launcher/joblib' is validated against ConfigStore schema",
                         category=UserWarning)
+
+
+#: glibc malloc settings: blocks up to 32 MB come from the heap, and freed heap memory is kept
+#: for reuse instead of being handed back to the kernel (docs/performance.md, "Memory")
+MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_TRIM_THRESHOLD_": "17179869184",
+              "MALLOC_TOP_PAD_": "536870912"}
+
+
+def reuse_freed_memory() -> None:
+    """Restart this entry point once, at its first line, with :data:`MALLOC_ENV` set.
+
+    By default glibc returns large freed blocks to the kernel, so each Levenberg-Marquardt
+    step's tens of MB of Jacobian and intermediates come back as fresh pages that the kernel
+    must zero on first touch: about a quarter of the wall time of ``experiment=any_trajectory``.
+    glibc reads these settings only when a process starts, hence the restart (the same
+    process id, arguments and streams). Only on Linux with glibc; left alone when any of
+    them is already set or ``MOBILE_NN_MALLOC=default``."""
+    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        return
+    if os.environ.get("MOBILE_NN_MALLOC") == "default" or any(k in os.environ for k in MALLOC_ENV):
+        return
+    os.environ.update(MALLOC_ENV)
+    os.execv(sys.executable, sys.orig_argv)
 
 
 class _Held(logging.Handler):

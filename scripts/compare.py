@@ -16,6 +16,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import _console  # noqa: E402  (before the library: it holds what libraries log on import)
 
+if __name__ == "__main__":
+    _console.reuse_freed_memory()  # before the heavy imports: it restarts the process
+
 _console.hold_import_logs()
 
 import hydra  # noqa: E402

@@ -161,3 +161,27 @@ def test_quiet_console_keeps_library_records_in_the_file_only(root_logging, tmp_
         assert msg in kept, msg  # the file keeps everything
     assert "the project's own" in shown and "a library's error" in shown
     assert ("held on import" in shown) == verbose and ("a library's warning" in shown) == verbose, shown
+
+
+# ---------------------------------------------------------------- allocator settings
+
+@pytest.mark.skipif(not (sys.platform.startswith("linux") and __import__("platform").libc_ver()[0] == "glibc"),
+                    reason="the malloc settings are glibc's")
+def test_entry_points_restart_once_with_the_malloc_settings():
+    """The restart keeps the process id and the arguments, sets every setting, and happens
+    once; a setting the user gave, or MOBILE_NN_MALLOC=default, leaves the process alone."""
+    code = ("import os, sys; sys.path.insert(0, 'scripts'); import _console; "
+            "print(os.getpid(), flush=True); _console.reuse_freed_memory(); "
+            "print(os.getpid(), *(os.environ.get(k) for k in _console.MALLOC_ENV), sys.argv[1:])")
+    env = {k: v for k, v in train_env().items() if k not in _console.MALLOC_ENV and k != "MOBILE_NN_MALLOC"}
+    lines = subprocess.run([sys.executable, "-c", code, "x=1"], cwd=REPO, env=env, capture_output=True, text=True,
+                           timeout=60, check=True).stdout.splitlines()
+    # the first process prints its id and restarts; the second prints it again, then the settings
+    assert len(lines) == 3, f"expected exactly one restart:\n{lines}"
+    pid, again, (pid2, *values, args) = lines[0], lines[1], lines[2].split(" ", 4)
+    assert pid == again == pid2
+    assert values == list(_console.MALLOC_ENV.values()) and args == "['x=1']"
+    for extra in ({"MALLOC_TOP_PAD_": "0"}, {"MOBILE_NN_MALLOC": "default"}):
+        lines = subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**env, **extra}, capture_output=True,
+                               text=True, timeout=60, check=True).stdout.splitlines()
+        assert len(lines) == 2 and lines[1].split()[1:4] != list(_console.MALLOC_ENV.values())
