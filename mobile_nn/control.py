@@ -19,7 +19,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .identification import StageResult, pose_sq_error
-from .layout import stack_steps, zeros
+from .layout import feature_major, stack_steps, zeros
 from .members import Members, call
 from .models.base import Controller, Predictor
 from .optim import StageConfig, check_finite, is_residual_optimizer, lr_at, make_optimizer
@@ -114,7 +114,7 @@ def closed_loop(policy: Callable[[int, torch.Tensor], torch.Tensor], plant, q0: 
         observe: ``observe(k, q_measured, command, q_measured_next)`` after each step.
         progress: a tqdm description, or None for no bar.
     Autograd records the loop or not, as the caller's context says."""
-    q = q0 if q0.dim() < 2 else q0.mT.contiguous().mT  # feature-major, as the models keep it (mobile_nn.layout)
+    q = feature_major(q0)  # as the models keep their features (mobile_nn.layout)
     q_meas = q if measure is None else measure(q)
     qs, qms, us, ucs = [q], [q_meas], [], []
     for k in tqdm(range(n_steps), desc=progress, disable=progress is None, leave=False):

@@ -13,7 +13,12 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["zeros", "cat_features", "stack_features", "linear", "stack_steps"]
+__all__ = ["feature_major", "zeros", "cat_features", "stack_features", "linear", "stack_steps"]
+
+
+def feature_major(x: torch.Tensor) -> torch.Tensor:
+    """``x`` (..., robots, F) with its values laid out feature-major (a copy unless they are)."""
+    return x if x.dim() < 2 else x.mT.contiguous().mT
 
 
 def zeros(like: torch.Tensor, batch_shape: Sequence[int], n: int) -> torch.Tensor:
@@ -31,9 +36,7 @@ def cat_features(xs: Sequence[torch.Tensor]) -> torch.Tensor:
 
 def stack_features(xs: Sequence[torch.Tensor]) -> torch.Tensor:
     """``torch.stack(xs, -1)``, feature-major."""
-    if xs[0].dim() < 1:
-        return torch.stack(tuple(xs), -1)
-    return torch.stack(tuple(xs), -2).mT
+    return cat_features([x[..., None] for x in xs])
 
 
 def linear(x: torch.Tensor, W: torch.Tensor) -> torch.Tensor:

@@ -21,7 +21,8 @@ import sys
 import warnings
 from pathlib import Path
 
-__all__ = ["reuse_freed_memory", "hold_import_logs", "quiet_console", "job_line", "train_summary", "evaluate_summary", "compare_summary"]
+__all__ = ["reuse_freed_memory", "hold_import_logs", "quiet_console", "job_line", "train_summary", "evaluate_summary",
+           "compare_summary"]
 
 #: loggers whose records stay on the console (the project's own and Hydra's)
 OWN_LOGGERS = ("mobile_nn", "__main__", "hydra")
