@@ -43,6 +43,9 @@ from .trajectories import get as get_trajectory
 __all__ = ["build_parts", "validate", "run_config", "train_main", "report_errors", "group_options"]
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+STAGES = ("identification.series_parallel", "identification.parallel", "controller")
+MAX_UNITS = 4096  # a hidden-by-hidden matrix of this size is already 128 MiB
+_ABSENT = object()
 
 
 def group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
@@ -52,8 +55,7 @@ def group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
 
 
 def hydra_group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
-    """Hydra's own config groups (hydra/launcher, hydra/sweeper/sampler, ...) and their
-    options as Hydra's search path finds them: its own, its plugins' and conf/hydra/'s."""
+    """Hydra's own groups (hydra/launcher, ...) and their options: its own, its plugins' and conf/hydra/'s."""
     with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):  # restores GlobalHydra on exit
         loader, out, todo = GlobalHydra.instance().config_loader(), {}, ["hydra"]
         while todo:
@@ -64,8 +66,7 @@ def hydra_group_options(conf_dir: Path = CONF_DIR) -> dict[str, list[str]]:
 
 
 def check_group_overrides(argv: list[str], conf_dir: Path = CONF_DIR) -> None:
-    """Reject ``group=option`` overrides naming an option (or a Hydra group) that does not
-    exist, in one line (before Hydra prints its multi-line message)."""
+    """Reject ``group=option`` overrides naming a missing option (or Hydra group) in one line, before Hydra's."""
     groups = group_options(conf_dir)
     if any(a.lstrip("+~").startswith("hydra/") for a in argv):
         groups.update(hydra_group_options(conf_dir))
@@ -83,9 +84,8 @@ def check_group_overrides(argv: list[str], conf_dir: Path = CONF_DIR) -> None:
 
 
 def precheck(config_name: str, argv: list[str], conf_dir: Path = CONF_DIR) -> None:
-    """Compose the config the way Hydra will and turn any override error into one
-    ConfigError line (Hydra's own report spans several lines). Sweeps and other flags
-    (-m, -c job, --help, ...) are left to Hydra once the group options are checked."""
+    """Compose the config as Hydra will, turning any override error into one ConfigError line (Hydra's spans
+    several). Sweeps and other flags (-m, -c job, --help, ...) are left to Hydra once the group options are checked."""
     check_group_overrides(argv, conf_dir)
     if not any(a.startswith("-") for a in argv):
         compose_config(config_name, argv, conf_dir)
@@ -108,20 +108,14 @@ def compose_config(config_name: str, overrides: list[str], conf_dir: Path = CONF
         GlobalHydra.instance().clear()
 
 
-_ABSENT = object()
-MAX_UNITS = 4096  # a hidden-by-hidden matrix of this size is already 128 MiB
-
-
 def _first_line(e: BaseException) -> str:
-    """The first non-blank line of an error's message (its type's name if it has none)."""
     return next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
 
 
 def _need(cfg: DictConfig, keys: str | tuple[str, ...], ok: Callable[[object], bool], what: str,
           required: bool = False, optional: bool = False) -> None:
-    """Raise ``ConfigError("<key>=<value>: must be <what>")`` unless ``ok(value)``, for each of
-    ``keys``. An absent key passes unless ``required`` (then it is None); None passes when
-    ``optional``."""
+    """Raise ``ConfigError("<key>=<value>: must be <what>")`` unless ``ok(value)``, for each of ``keys``. An
+    absent key passes unless ``required`` (then it is None); None passes when ``optional``."""
     for key in (keys,) if isinstance(keys, str) else keys:
         v = OmegaConf.select(cfg, key, default=None if required else _ABSENT)
         if not (v is _ABSENT or (optional and v is None) or ok(v)):
@@ -132,10 +126,8 @@ def _need(cfg: DictConfig, keys: str | tuple[str, ...], ok: Callable[[object], b
 def _positive(cfg: DictConfig, *keys: str, integer: bool = False, zero: bool = False, at_most: float | None = None,
               required: bool = True, optional: bool = False) -> None:
     """Each of ``keys`` must be a positive (``zero``: non-negative) finite number or integer < 2^31."""
-    low = 0 if zero else 1
-
     def ok(v):
-        return ((is_int(v, low) if integer else is_real(v) and (v >= 0 if zero else v > 0))
+        return ((is_int(v, 0 if zero else 1) if integer else is_real(v) and (v >= 0 if zero else v > 0))
                 and (at_most is None or v <= at_most))
     what = (f"{'a non-negative' if zero else 'a positive'} {'integer' if integer else 'finite number'}"
             + ("" if at_most is None else f" <= {at_most:g}"))
@@ -148,9 +140,8 @@ def _one_of(cfg: DictConfig, key: str, options, required: bool = False, optional
 
 
 def validate(cfg: DictConfig) -> None:
-    """Check every value the run depends on before any work starts; raise ConfigError naming
-    the full key, the value and what is allowed. (The excitation's and the trajectory's keys
-    are their classes' to check, in :func:`build_parts`, also before any work starts.)"""
+    """Check every value the run depends on before any work starts; raise ConfigError naming the full key, the value
+    and what is allowed. The excitation's and the trajectory's classes check their own keys, in :func:`build_parts`."""
     # every value must resolve (a bad ${...} interpolation would otherwise fail mid-run)
     try:
         OmegaConf.to_container(cfg, resolve=True)
@@ -210,9 +201,6 @@ def validate(cfg: DictConfig) -> None:
         stage_config(cfg, stage, population=int(cfg.get("population", 1) or 1))
 
 
-STAGES = ("identification.series_parallel", "identification.parallel", "controller")
-
-
 def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
     """The training stage at ``key``, its optimiser built from its ``_target_`` node and
     tried on a dummy parameter, so a bad class or argument fails here in one line."""
@@ -229,8 +217,7 @@ def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
         # name the node's keys the message is about (the class's arguments, or its _target_)
         named = sorted((first.find(str(k)), f"{key}.optimizer.{k}") for k in node if k not in ("_target_", "_partial_")
                        and re.search(rf"\b{re.escape(str(k))}\b", first))
-        where = ", ".join(n for _, n in named) or f"{key}.optimizer" + (
-            "._target_" if "target" in first.lower() else "")
+        where = ", ".join(n for _, n in named) or f"{key}.optimizer{'._target_' if 'target' in first.lower() else ''}"
         raise ConfigError(f"{where}: {first}") from None
     if not hasattr(probe, "step") or not hasattr(probe, "param_groups"):
         raise ConfigError(f"{key}.optimizer: {node._target_} is not an optimiser (no step / param_groups)")
@@ -305,11 +292,9 @@ def _cleanup_empty_run(out_dir: Path) -> None:
 
 
 def report_errors(fn: Callable[[], float], out_dir: Path, multirun: bool = False) -> float:
-    """Run ``fn``; turn known errors into one line on stderr and a non-zero exit. In a
-    multirun job every failure, expected or not, returns an infinite objective (the sweep
-    goes on) and is recorded in the kept job dir's metrics.json (``status`` config_error |
-    diverged | error, ``error``, ``objective: Infinity``) for the sweep summary."""
-
+    """Run ``fn``; turn known errors into one line on stderr and a non-zero exit. In a multirun job every failure,
+    expected or not, returns an infinite objective (the sweep goes on) and is recorded in the kept job dir's
+    metrics.json (``status`` config_error | diverged | error, ``error``, ``objective: Infinity``) for the summary."""
     full = os.environ.get("HYDRA_FULL_ERROR") == "1"
     before = file_stamp(Path(out_dir) / "metrics.json") if multirun else None
     try:
@@ -383,19 +368,17 @@ def load_run_models(run_dir: str | Path):
 
 
 def make_tracker(cfg: DictConfig, run_dir, name: str | None = None, key: str = "controller"):
-    """The TrackingController that ``cfg.<key>`` describes (the root config is passed so
-    that a controller config can interpolate e.g. ``${robot.L}``)."""
+    """The TrackingController that ``cfg.<key>`` describes (``cfg`` is the root, for e.g. ``${robot.L}``)."""
     ccfg = OmegaConf.select(cfg, key)
     kind = ccfg.get("kind", "neural")
     if kind == "neural":
         if run_dir is None:
             raise ConfigError("run=null: the neural controller needs run=<training run dir>")
         predictor, controller = load_run_models(run_dir)
+        given = ("adapt_lr", "adapt_optimizer", "frame", "adapt_error", "adapt_delay")
         try:  # NeuralTracker checks its arguments (the ones not given take its defaults)
             return NeuralTracker(controller, predictor, adapt=bool(ccfg.get("adapt", False)), name=name,
-                                 **{k: ccfg[k] for k in ("adapt_lr", "adapt_optimizer", "frame", "adapt_error",
-                                                         "adapt_delay")
-                                    if k in ccfg})
+                                 **{k: ccfg[k] for k in given if k in ccfg})
         except ValueError as e:
             raise ConfigError(str(e)) from None
     tracker = _instantiate(cfg, f"{key}.tracker")
@@ -419,9 +402,8 @@ def evaluate_main(cfg: DictConfig, out_dir: str | Path) -> float:
     tracker = make_tracker(cfg, cfg.get("run"))
     atomic_write_bytes(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
     ep = evaluate(tracker, robot, trajectory, scenario, dtype=DTYPES[cfg.dtype], progress=bool(cfg.progress))
-    metrics = episode_metrics(ep)
-    metrics.update({"controller": tracker.name, "trajectory": trajectory.name, "scenario": scenario.name,
-                    "run": None if cfg.get("run") is None else str(cfg.run)})
+    metrics = {**episode_metrics(ep), "controller": tracker.name, "trajectory": trajectory.name,
+               "scenario": scenario.name, "run": None if cfg.get("run") is None else str(cfg.run)}
     logger = Logger(out / "tb")
     try:
         write_episode(out, ep, metrics, logger, figures=bool(cfg.figures), animate=bool(cfg.animate))

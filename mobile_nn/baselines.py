@@ -52,16 +52,13 @@ class Kanayama(TrackingController):
     Args:
         K_x, K_theta: gains (>= 0). Defaults were tuned once on the paper's lemniscate
             from its start pose (``benchmarks/tune_kanayama.py``).
-        K_y: lateral gain; ``None`` gives the critically damped K_theta^2 / 4 (the
-            linearised lateral error then has a double pole).
+        K_y: lateral gain; ``None``: critically damped, K_theta^2 / 4 (the linearised lateral error has a double pole).
         L: distance between the wheels (m).
-        v_max: wheel-speed bound (m/s); ``None`` = unbounded. A command beyond it is
-            scaled down as a whole (both wheels by the same factor), which keeps the
-            turning radius instead of distorting it as per-wheel clipping would.
-        target: ``current`` uses q_r(k) with v_r(k), omega_r(k) (the law as published,
-            sampled; with the forward-difference reference zero error stays zero);
-            ``next`` uses q_r(k+1), as the neural controller does. See the docs for the
-            comparison that chose ``current``."""
+        v_max: wheel-speed bound (m/s); ``None`` = unbounded. A command beyond it is scaled down as a whole (both wheels
+            by the same factor), which keeps the turning radius instead of distorting it as per-wheel clipping would.
+        target: ``current`` uses q_r(k) with v_r(k), omega_r(k) (the law as published, sampled; with the
+            forward-difference reference zero error stays zero); ``next`` uses q_r(k+1), as the neural controller does.
+            See the docs for the comparison that chose ``current``."""
 
     name = "kanayama"
 
@@ -106,44 +103,37 @@ class NMPC(TrackingController):
         sum_j  w_pos |p_r(k+j) - p(k+j)|^2 + w_theta wrap(theta_r - theta)^2   (x w_terminal at j = H)
              + w_u |d(k+j-1)|^2 + w_du |d(k+j-1) - d(k+j-2)|^2,   d = u - u_ff
 
-    subject to |V_R|, |V_L| <= v_max, and applies the first move. ``u_ff`` are the
-    reference's feedforward wheel speeds, so both control terms act on the correction d:
-    its size (effort) and its change from sample to sample (rate); d(k-1) is the
-    correction applied at the previous sample (zero before k = 0). On the reference the
-    feedforward costs exactly zero, so zero tracking error stays zero (a plain rate term
-    on u would fight the changing feedforward and leave a small steady error).
-    The position error is world-frame (its norm equals the robot-frame one). Reference
-    samples past the end of ``ref.q_ext`` are held at the last one.
+    subject to |V_R|, |V_L| <= v_max, and applies the first move. ``u_ff`` are the reference's feedforward wheel speeds,
+    so both control terms act on the correction d: its size (effort) and its change from sample to sample (rate); d(k-1)
+    is the correction applied at the previous sample (zero before k = 0). On the reference the feedforward costs exactly
+    zero, so zero tracking error stays zero (a plain rate term on u would fight the changing feedforward and leave a
+    small steady error). The position error is world-frame (its norm equals the robot-frame one). Reference samples past
+    the end of ``ref.q_ext`` are held at the last one.
 
-    Each solve is warm-started from the previous solution shifted by one step (last move
-    repeated). A solve whose status is not success counts in ``failures`` and the
-    controller applies the shifted previous solution instead (at k = 0: the feedforward
-    clipped to the bound); it never returns NaN. ``solve_times`` holds the wall time of
-    every solve (one entry per robot per sample; ``solve_cpu_times`` the same in thread CPU
-    time, which leaves out time the OS scheduled other work). Batches are solved robot
-    by robot, each with its own warm start.
+    Each solve is warm-started from the previous solution shifted by one step (last move repeated). A solve whose status
+    is not success counts in ``failures`` and the controller applies the shifted previous solution instead (at k = 0:
+    the feedforward clipped to the bound); it never returns NaN. ``solve_times`` holds the wall time of every solve (one
+    entry per robot per sample; ``solve_cpu_times`` the same in thread CPU time, which leaves out time the OS scheduled
+    other work). Batches are solved robot by robot, each with its own warm start.
 
     Args:
         horizon: H >= 1 steps.
         L, Ts: nominal model (must match the reference's Ts).
         v_max: wheel-speed bound (m/s), ``None`` = unbounded.
         w_pos, w_theta, w_terminal, w_u, w_du: cost weights (>= 0).
-        solver: ``sqp_qrqp`` (default: CasADi ``sqpmethod`` with CasADi's dense
-            active-set ``qrqp`` for the QPs), ``sqp_qpoases``, ``sqp_osqp`` (the same SQP
-            with another QP solver) or ``ipopt`` (interior point). The docs give the
-            measurements behind the default.
-        hessian: SQP only: ``exact`` (default; negative eigenvalues reflected) or
-            ``gauss-newton`` (2 J_r^T J_r of the residuals; converges slowly when the
-            residuals stay large, e.g. under a tight v_max).
+        solver: ``sqp_qrqp`` (default: CasADi ``sqpmethod`` with CasADi's dense active-set ``qrqp`` for the QPs),
+            ``sqp_qpoases``, ``sqp_osqp`` (the same SQP with another QP solver) or ``ipopt`` (interior point). The docs
+            give the measurements behind the default.
+        hessian: SQP only: ``exact`` (default; negative eigenvalues reflected) or ``gauss-newton`` (2 J_r^T J_r of the
+            residuals; converges slowly when the residuals stay large, e.g. under a tight v_max).
         max_iter: iteration cap of the solver (SQP iterations or IPOPT iterations).
         tol: IPOPT tolerance (ignored by the SQP solvers, which use their own)."""
 
     name = "nmpc"
 
-    def __init__(self, horizon: int = 8, L: float = 0.306, Ts: float = 0.1,
-                 v_max: float | None = None, w_pos: float = 1.0, w_theta: float = 1.0,
-                 w_terminal: float = 1.0, w_u: float = 1e-3, w_du: float = 1e-3,
-                 solver: str = "sqp_qrqp", hessian: str = "exact", max_iter: int = 100,
+    def __init__(self, horizon: int = 8, L: float = 0.306, Ts: float = 0.1, v_max: float | None = None,
+                 w_pos: float = 1.0, w_theta: float = 1.0, w_terminal: float = 1.0, w_u: float = 1e-3,
+                 w_du: float = 1e-3, solver: str = "sqp_qrqp", hessian: str = "exact", max_iter: int = 100,
                  tol: float = 1e-8, name: str | None = None):
         p, c = "controller.tracker.", ConfigError
         for key, v in (("horizon", horizon), ("max_iter", max_iter)):
@@ -205,9 +195,8 @@ class NMPC(TrackingController):
             # instead of 3 trials) keeps the full SQP step from running off when few
             # bounds are active. Both settings were needed for a near-zero failure rate.
             opts = {"qpsol": qp, "qpsol_options": {**qp_opts, "error_on_fail": False}, "print_header": False,
-                    "print_iteration": False, "print_status": False, "print_time": False,
-                    "max_iter": self.max_iter, "error_on_fail": False,
-                    "convexify_strategy": "eigen-reflect", "max_iter_ls": 20}
+                    "print_iteration": False, "print_status": False, "print_time": False, "max_iter": self.max_iter,
+                    "error_on_fail": False, "convexify_strategy": "eigen-reflect", "max_iter_ls": 20}
             if self.hessian == "gauss-newton":
                 # 2 Jr^T Jr: positive semi-definite by construction
                 lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 0)
@@ -254,8 +243,7 @@ class NMPC(TrackingController):
     # -- helpers -----------------------------------------------------------------------
     @staticmethod
     def _window(a: np.ndarray, start: int, n: int) -> np.ndarray:
-        idx = np.minimum(np.arange(start, start + n), a.shape[0] - 1)
-        return a[idx]
+        return a[np.minimum(np.arange(start, start + n), a.shape[0] - 1)]
 
     def _clip(self, u: np.ndarray) -> np.ndarray:
         return u if self.v_max is None else np.clip(u, -self.v_max, self.v_max)
@@ -285,11 +273,8 @@ class NMPC(TrackingController):
 # ------------------------------------------------------------------- closed-loop runs
 def _lemniscate_setup(n_steps: int = 100):
     """The paper's robot, reference and start pose (one period = 100 samples)."""
-    plant = Unicycle(L=0.306, Ts=0.1)
-    traj = Lemniscate()
-    ref = traj.reference(n_steps, plant.Ts)
-    q0 = torch.tensor(traj.start_pose(), dtype=torch.float64)
-    return plant, ref, q0
+    plant, traj = Unicycle(L=0.306, Ts=0.1), Lemniscate()
+    return plant, traj.reference(n_steps, plant.Ts), torch.tensor(traj.start_pose(), dtype=torch.float64)
 
 
 def _run(tracker: TrackingController, plant: Unicycle, ref: Reference, q0: torch.Tensor):
@@ -297,5 +282,4 @@ def _run(tracker: TrackingController, plant: Unicycle, ref: Reference, q0: torch
     noise, saturation, disturbance or mismatch); returns (episode, tracking metrics)."""
     with torch.no_grad():
         ep = run_episode(tracker, plant, ref, q0, Scenario())
-    m = tracking_metrics(torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q), torch.as_tensor(ep.u))
-    return ep, m
+    return ep, tracking_metrics(torch.as_tensor(ep.q_ref), torch.as_tensor(ep.q), torch.as_tensor(ep.u))

@@ -1,13 +1,11 @@
 """Trained controllers outside the trainer: load a run directory, step it, export it.
 
-:func:`load_policy` rebuilds the controller and the predictor from the checkpoint metadata
-alone (no Hydra) and returns a :class:`Policy`: ``reset(q0)``, then ``step(pose, t) ->
-(VR, VL)`` once per control sample; with ``adapt=True`` it goes on adapting the controller
-online through the frozen predictor (the :class:`~mobile_nn.tracking.NeuralTracker` rule).
-:func:`export` writes the fused controller ``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)``
-and the predictor's step for use without this package, as ``torch.export`` programs
-(:func:`export_pt2`, the default) or ONNX (:func:`export_onnx`); ``scripts/export.py`` is
-its command line."""
+:func:`load_policy` rebuilds the controller and the predictor from the checkpoint metadata alone (no Hydra) and returns
+a :class:`Policy`: ``reset(q0)``, then ``step(pose, t) -> (VR, VL)`` once per control sample; with ``adapt=True`` it
+goes on adapting the controller online through the frozen predictor (the :class:`~mobile_nn.tracking.NeuralTracker`
+rule). :func:`export` writes the fused controller ``(pose, q_ref1, q_ref2, u_prev) -> (VR, VL)`` and the predictor's
+step for use without this package, as ``torch.export`` programs (:func:`export_pt2`, the default) or ONNX
+(:func:`export_onnx`); ``scripts/export.py`` is its command line."""
 from __future__ import annotations
 
 import copy
@@ -51,8 +49,7 @@ EXPORT_VERSION = 1
 
 # ---------------------------------------------------------------------------- building
 def _load_model(path: Path, kind: str):
-    """The model in checkpoint ``path``, rebuilt by :func:`mobile_nn.models.from_checkpoint`,
-    of the one kind the step API and the exporters know (they use the Elman context state directly)."""
+    """Checkpoint ``path``'s model, which must be of ``kind`` (the step API and exporters use the Elman state)."""
     payload = load_checkpoint(path)
     got = (payload.get("metadata") or {}).get("kind")
     if got != kind:
@@ -101,9 +98,9 @@ def load_models(run_dir: str | Path, need_predictor: bool = False):
 def build_trajectory(spec) -> Trajectory:
     """A trajectory from a registry name, a config section or a trajectory object.
 
-    A config section (a run's ``trajectory``) names a class of the registry
-    (:mod:`mobile_nn.trajectories`; nothing else is imported) by its path in ``_target_``
-    or by its registry name in ``name``; the other keys are its parameters."""
+    A config section (a run's ``trajectory``) names a class of the registry (:mod:`mobile_nn.trajectories`; nothing
+    else is imported) by its path in ``_target_`` or by its registry name in ``name``; the other keys are its
+    parameters."""
     if isinstance(spec, Trajectory):
         return spec
     if isinstance(spec, str):
@@ -128,17 +125,17 @@ def build_trajectory(spec) -> Trajectory:
 class Policy:
     """A trained controller stepped one control sample at a time, on a robot or in a sim.
 
-    Sample k of the reference is ``round(t / Ts)``; at sample k the controller sees the
-    measured pose q(k), the reference poses q_r(k+1), q_r(k+2) and its own previous
-    command, and returns the wheel speeds (VR, VL) in m/s to hold until the next sample.
+    Sample k of the reference is ``round(t / Ts)``; at sample k the controller sees the measured pose q(k), the
+    reference poses q_r(k+1), q_r(k+2) and its own previous command, and returns the wheel speeds (VR, VL) in m/s to
+    hold until the next sample.
 
     Args:
         controller: a trained controller (features + forward).
         predictor: the frozen predictor (needed for ``adapt=True`` only).
         Ts: control sample time in seconds (the one the controller was trained at).
-        trajectory: a :class:`~mobile_nn.trajectories.Trajectory`, a registry name, a
-            config mapping, or a fixed :class:`~mobile_nn.trajectories.Reference`. A
-            trajectory is sampled as far ahead as ``t`` asks; a Reference ends where it ends.
+        trajectory: a :class:`~mobile_nn.trajectories.Trajectory`, a registry name, a config mapping, or a fixed
+            :class:`~mobile_nn.trajectories.Reference`. A trajectory is sampled as far ahead as ``t`` asks; a
+            Reference ends where it ends.
         L: wheel base in metres (informational; kept for exports and simulation).
         adapt, adapt_lr, adapt_optimizer, frame, adapt_error, adapt_delay: online adaptation, as in
             :class:`~mobile_nn.tracking.NeuralTracker` (``adapt_error=None``: its default)."""
@@ -205,31 +202,30 @@ class Policy:
 
     # ------------------------------------------------------------------ stepping
     def reset(self, q0=None) -> None:
-        """Start a run: from ``q0`` (3,) for one robot or (B, 3) for a batch (default: the
-        trajectory's start pose). Clears the previous control and the predictor's state
-        and, when adapting, restores the trained weights."""
+        """Start a run: from ``q0`` (3,) for one robot or (B, 3) for a batch (default: the trajectory's start pose).
+        Clears the previous control and the predictor's state and, when adapting, restores the trained weights."""
         q = self._pose(self.start_pose if q0 is None else q0, "q0")
         self.tracker.reset(q, self._ref)
         self._batch = tuple(q.shape[:-1])
         self._last = None
 
     def step(self, pose, t: float) -> tuple[float, float]:
-        """Wheel speeds (VR, VL) in m/s for one robot at measured ``pose`` (x, y, theta)
-        and time ``t`` (s) since the start of the reference."""
+        """Wheel speeds (VR, VL) in m/s for one robot at measured ``pose`` (x, y, theta) and time ``t`` (s) since the
+        start of the reference."""
         u = self._step(self._pose(pose, "pose", (1,)), t)
         return float(u[0]), float(u[1])
 
     def step_batch(self, poses, t: float):
-        """(B, 2) wheel speeds for (B, 3) poses at one time ``t``; a tensor in gives a
-        tensor out (in its dtype), anything else an ndarray."""
+        """(B, 2) wheel speeds for (B, 3) poses at one time ``t``; a tensor in gives a tensor out (in its dtype),
+        anything else an ndarray."""
         u = self._step(self._pose(poses, "poses", (2,)), t)
         if isinstance(poses, torch.Tensor):  # a copy: u is also the next step's u_prev
             return u.to(poses.dtype if poses.is_floating_point() else self.dtype, copy=True)
         return u.numpy().copy()
 
     def _pose(self, x, what: str, dims=(1, 2)) -> torch.Tensor:
-        """A finite copy of ``x`` (the caller may reuse its buffer; the policy keeps the last
-        pose) of shape (3,) (``dims`` (1,)), (B, 3) (``dims`` (2,)) or either."""
+        """A finite copy of ``x`` (the caller may reuse its buffer; the policy keeps the last pose) of shape (3,)
+        (``dims`` (1,)), (B, 3) (``dims`` (2,)) or either."""
         try:
             q = (x.detach().to(self.dtype, copy=True) if isinstance(x, torch.Tensor)
                  else torch.tensor(x, dtype=self.dtype))
@@ -284,21 +280,20 @@ def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None
     Args:
         run_dir: holds controller.pt, predictor.pt and config.yaml.
         adapt: keep adapting the controller online through the frozen predictor.
-        adapt_lr, adapt_optimizer, adapt_error, frame, adapt_delay: the online rule; each
-            defaults to the run's ``controller.<key>`` in config.yaml, else 0.01, ``sgd``,
-            the :class:`~mobile_nn.tracking.NeuralTracker` default, ``exact`` and 0.
-        trajectory: what to follow instead of the run's own trajectory: a Trajectory,
-            a registry name, a config mapping, or a fixed Reference.
+        adapt_lr, adapt_optimizer, adapt_error, frame, adapt_delay: the online rule; each defaults to the run's
+            ``controller.<key>`` in config.yaml, else 0.01, ``sgd``, the :class:`~mobile_nn.tracking.NeuralTracker`
+            default, ``exact`` and 0.
+        trajectory: what to follow instead of the run's own trajectory: a Trajectory, a registry name, a config
+            mapping, or a fixed Reference.
     Raises:
         CheckpointError: missing run directory, files, or checkpoints that do not fit.
         ValueError: bad arguments, or a trajectory that cannot be rebuilt."""
     run_dir = Path(run_dir)
     controller, predictor, cfg = load_models(run_dir, need_predictor=bool(adapt))
     robot = _robot_from_config(cfg, run_dir)
+    trajectory = cfg.get("trajectory") if trajectory is None else trajectory
     if trajectory is None:
-        trajectory = cfg.get("trajectory")
-        if trajectory is None:
-            raise CheckpointError(f"{run_dir}/config.yaml has no trajectory section; pass trajectory=")
+        raise CheckpointError(f"{run_dir}/config.yaml has no trajectory section; pass trajectory=")
     ccfg = cfg.get("controller") if isinstance(cfg.get("controller"), dict) else {}
     pick = lambda given, key, default: given if given is not None else ccfg.get(key, default)
     return Policy(controller, predictor, Ts=robot.Ts, L=robot.L, trajectory=trajectory, adapt=adapt,
@@ -310,9 +305,9 @@ def load_policy(run_dir: str | Path, adapt: bool = False, adapt_lr: float | None
 
 # ---------------------------------------------------------------------------- export
 class ControllerGraph(nn.Module):
-    """Features and MLP fused: ``forward(pose, q_ref1, q_ref2, u_prev) -> (B, 2)`` wheel
-    speeds (m/s); ``predict(u, q_in, hco, h) -> (q_next, hco_next, h_next)`` is one step of
-    the Elman predictor (state starts at zeros (B, hidden))."""
+    """Features and MLP fused: ``forward(pose, q_ref1, q_ref2, u_prev) -> (B, 2)`` wheel speeds (m/s);
+    ``predict(u, q_in, hco, h) -> (q_next, hco_next, h_next)`` is one step of the Elman predictor (state starts at
+    zeros (B, hidden))."""
 
     def __init__(self, controller: Controller, predictor: Predictor | None = None):
         super().__init__()
@@ -328,18 +323,9 @@ class ControllerGraph(nn.Module):
 
 
 class _PredictorStep(ControllerGraph):
-    """:meth:`ControllerGraph.predict` as ``forward`` (torch.export and the ONNX exporter take
-    one method), built with only the predictor, so that its program has only its weights."""
+    """:meth:`ControllerGraph.predict` as ``forward`` (the exporters take one method), holding only the predictor."""
 
     forward = ControllerGraph.predict
-
-
-def _export_copy(policy: Policy, dtype: torch.dtype | None, with_predictor: bool) -> ControllerGraph:
-    """Frozen copies of the policy's networks in ``dtype`` (default: the policy's)."""
-    def frozen(m):
-        return None if m is None else copy.deepcopy(m).to(dtype or policy.dtype).eval().requires_grad_(False)
-
-    return ControllerGraph(frozen(policy.controller), frozen(policy.predictor) if with_predictor else None).eval()
 
 
 def _examples(graph: ControllerGraph, batch: int, seed: int = 0):
@@ -354,47 +340,24 @@ def _examples(graph: ControllerGraph, batch: int, seed: int = 0):
     return ctrl, pred
 
 
-def _programs(policy: Policy, path: str | Path, dtype, predictor: bool, fmt: str, suffix: str):
-    """The eager graph, its metadata and one ``(file, module, example inputs, input names,
-    output names)`` per exported program: the controller in ``path`` and, if there is a
-    predictor, its step in ``<stem>.predictor<suffix>`` beside it."""
-    graph = _export_copy(policy, dtype, predictor)
-    ctrl, pred = _examples(graph, 2)
-    path = Path(path)
-    md = export_metadata(policy, graph, fmt)
-    # each program holds only the weights it uses (torch.export keeps unused ones too)
-    jobs = [(path, ControllerGraph(graph.controller).eval(), ctrl, list(INPUT_NAMES), ["u"])]
-    if pred is not None:
-        ppath = path.with_name(path.stem + ".predictor" + suffix)
-        md["predictor_file"] = ppath.name
-        jobs.append((ppath, _PredictorStep(None, graph.predictor).eval(), pred, list(PREDICTOR_INPUT_NAMES),
-                     list(PREDICTOR_OUTPUT_NAMES)))
-    return graph, md, jobs
-
-
 def _dynamic_batch(args) -> tuple:
     """``dynamic_shapes`` making dimension 0 of every input one shared batch size."""
     batch = torch.export.Dim("batch")
     return tuple({0: batch} for _ in args)
 
 
-def _trajectory_description(policy: Policy) -> dict | None:
-    """The followed trajectory as ``{"name": registry name, **parameters}`` (None for a
-    fixed Reference)."""
-    t = policy.trajectory
-    return None if t is None else json.loads(json.dumps({"name": t.name, **dataclasses.asdict(t)}, default=str))
-
-
 def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[str, Any]:
     """What a consumer of an exported file needs besides the graph."""
     dtype = str(next(graph.controller.parameters()).dtype).replace("torch.", "")
+    t = policy.trajectory  # described as {"name": registry name, **parameters}; None for a fixed Reference
+    trajectory = None if t is None else json.loads(json.dumps({"name": t.name, **dataclasses.asdict(t)}, default=str))
     md = {"format": fmt, "export_version": EXPORT_VERSION, "dtype": dtype, "Ts": policy.Ts, "L": policy.L,
           "inputs": list(INPUT_NAMES), "outputs": ["u"], "controller": graph.controller.metadata(),
           "controller_inputs_meaning": {"pose": "(B,3) measured x, y, theta at sample k",
                                         "q_ref1": "(B,3) reference pose at k+1", "q_ref2": "(B,3) at k+2",
                                         "u_prev": "(B,2) last command VR, VL (zeros at k=0)",
                                         "u": "(B,2) wheel speeds VR, VL in m/s"},
-          "trajectory": _trajectory_description(policy)}
+          "trajectory": trajectory}
     if graph.predictor is not None:
         md.update(predictor=graph.predictor.metadata(), predictor_inputs=list(PREDICTOR_INPUT_NAMES),
                   predictor_outputs=list(PREDICTOR_OUTPUT_NAMES))
@@ -402,8 +365,8 @@ def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[st
 
 
 def _check_graph(run, graph: ControllerGraph, what: str) -> None:
-    """Compare the exported programs (``run(method, args)`` -> their outputs, a list) with the
-    eager graph on fresh inputs of another batch size."""
+    """Compare the exported programs (``run(method, args)`` -> their outputs, a list) with the eager graph on fresh
+    inputs of another batch size."""
     tol = 1e-9 if next(graph.controller.parameters()).dtype == torch.float64 else 1e-4
     for method, part, args in zip(("forward", "predict"), ("controller", "predictor"), _examples(graph, 5, seed=1)):
         if args is not None:
@@ -416,10 +379,24 @@ def _check_graph(run, graph: ControllerGraph, what: str) -> None:
 
 
 def _export(policy: Policy, path, dtype, predictor: bool, fmt: str, build, load) -> list[Path]:
-    """What every format shares: ``build(module, example args, input names, output names,
-    metadata) -> bytes`` makes each program, ``load(blobs) -> run(method, args)`` (None: no
-    runtime to check with) runs them to compare with PyTorch, then they are written."""
-    graph, md, jobs = _programs(policy, path, dtype, predictor, fmt, "." + fmt)
+    """What every format shares: the controller goes to ``path`` and, if there is a predictor, its step to
+    ``<stem>.predictor.<fmt>`` beside it. ``build(module, example args, input names, output names, metadata) -> bytes``
+    makes each program, ``load(blobs) -> run(method, args)`` (None: no runtime to check with) runs them to compare
+    with PyTorch, then they are written."""
+    def frozen(m):  # a copy in the export dtype (default: the policy's)
+        return None if m is None else copy.deepcopy(m).to(dtype or policy.dtype).eval().requires_grad_(False)
+
+    graph = ControllerGraph(frozen(policy.controller), frozen(policy.predictor) if predictor else None).eval()
+    ctrl, pred = _examples(graph, 2)
+    path = Path(path)
+    md = export_metadata(policy, graph, fmt)
+    # each program holds only the weights it uses (torch.export keeps unused ones too)
+    jobs = [(path, ControllerGraph(graph.controller).eval(), ctrl, list(INPUT_NAMES), ["u"])]
+    if pred is not None:
+        ppath = path.with_name(f"{path.stem}.predictor.{fmt}")
+        md["predictor_file"] = ppath.name
+        jobs.append((ppath, _PredictorStep(None, graph.predictor).eval(), pred, list(PREDICTOR_INPUT_NAMES),
+                     list(PREDICTOR_OUTPUT_NAMES)))
     blobs = [(out, build(module, args, ins, outs, md)) for out, module, args, ins, outs in jobs]
     run = load([blob for _, blob in blobs])
     if run is not None:
@@ -433,11 +410,10 @@ def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = Non
                predictor: bool = True) -> list[Path]:
     """``torch.export`` programs saved with ``torch.export.save`` (the default format).
 
-    One program per file (torch.export takes one method): ``path`` holds the fused controller
-    ``(pose, q_ref1, q_ref2, u_prev) -> u``; ``<stem>.predictor.pt2`` beside it (if the run has
-    a predictor and ``predictor`` is true) the predictor step ``(u, q_in, hco, h) -> (q_next,
-    hco_next, h_next)``. Inputs are (B, n), B dynamic. Both carry the export metadata as the
-    extra file ``mobile_nn.json``::
+    One program per file (torch.export takes one method): ``path`` holds the fused controller ``(pose, q_ref1, q_ref2,
+    u_prev) -> u``; ``<stem>.predictor.pt2`` beside it (if the run has a predictor and ``predictor`` is true) the
+    predictor step ``(u, q_in, hco, h) -> (q_next, hco_next, h_next)``. Inputs are (B, n), B dynamic. Both carry the
+    export metadata as the extra file ``mobile_nn.json``::
 
         extra = {"mobile_nn.json": ""}
         controller = torch.export.load("policy.pt2", extra_files=extra).module()
@@ -469,10 +445,9 @@ def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = Non
 
 
 def _onnx_translations() -> dict:
-    """ONNX translations overriding the exporter's: torchlib's ``aten::scalar_tensor``
-    (which the exporter wraps Python scalars in) makes a float32 constant and casts it, so
-    float64 graphs would see the 2 pi of the angle wrap rounded to float32 (~1e-7 rad off
-    per turn); this one makes the constant in its own dtype."""
+    """ONNX translations overriding the exporter's: torchlib's ``aten::scalar_tensor`` (which the exporter wraps
+    Python scalars in) makes a float32 constant and casts it, so float64 graphs would see the 2 pi of the angle wrap
+    rounded to float32 (~1e-7 rad off per turn); this one makes the constant in its own dtype."""
     import onnx_ir as ir
     from onnxscript import opset18 as op
 
@@ -486,12 +461,11 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
                 predictor: bool = True, opset: int = 18) -> list[Path]:
     """ONNX through the dynamo-based exporter (``torch.onnx.export(..., dynamo=True)``).
 
-    Two files (default opset 18, the exporter's lowest native one): ``path`` holds the fused
-    controller (inputs pose, q_ref1, q_ref2, u_prev; output u), ``<stem>.predictor.onnx``
-    beside it the predictor step (inputs u, q_in, hco, h; outputs q_next, hco_next, h_next), if
-    the run has one and ``predictor`` is true. The batch axis is dynamic; export metadata is in
-    each model's ``metadata_props["mobile_nn"]`` (JSON). With onnxruntime installed the files
-    are run and compared with PyTorch before they are written."""
+    Two files (default opset 18, the exporter's lowest native one): ``path`` holds the fused controller (inputs pose,
+    q_ref1, q_ref2, u_prev; output u), ``<stem>.predictor.onnx`` beside it the predictor step (inputs u, q_in, hco, h;
+    outputs q_next, hco_next, h_next), if the run has one and ``predictor`` is true. The batch axis is dynamic; export
+    metadata is in each model's ``metadata_props["mobile_nn"]`` (JSON). With onnxruntime installed the files are run
+    and compared with PyTorch before they are written."""
     try:
         import onnx
         import onnxscript  # noqa: F401  (the dynamo exporter's translation library)

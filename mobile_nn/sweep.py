@@ -1,13 +1,10 @@
-"""Sweeps (``python scripts/train.py -m ...``): a run's objective, the record of a failed
-job, and the end-of-sweep summary.
+"""Sweeps (``python scripts/train.py -m ...``): a run's objective, a failed job's record and the end-of-sweep summary.
 
-* :func:`objective_value`: what a job returns to the sweeper, ``inf`` unless status ``ok``
-  (a failed job ranks last, never first).
-* :func:`record_failure`: ``<job dir>/metrics.json`` for a job that raised, so every job
-  leaves a record (``status``, ``error``, ``objective: Infinity``).
-* :class:`SweepSummary`: a Hydra callback listing every job, best first, in the sweep
-  dir's ``summary.json`` and ``summary.md``; ``hydra/callbacks=summary`` enables it
-  (``hparams_search=optuna`` does by itself)."""
+* :func:`objective_value`: what a job returns to the sweeper, ``inf`` unless status ``ok`` (a failed job ranks last).
+* :func:`record_failure`: ``<job dir>/metrics.json`` for a job that raised, so every job leaves a record (``status``,
+  ``error``, ``objective: Infinity``).
+* :class:`SweepSummary`: a Hydra callback listing every job, best first, in the sweep dir's ``summary.json`` and
+  ``summary.md``; ``hydra/callbacks=summary`` enables it (``hparams_search=optuna`` does by itself)."""
 from __future__ import annotations
 
 import json
@@ -42,8 +39,7 @@ def objective_value(metrics: dict, key: str = DEFAULT_OBJECTIVE) -> float:
 
 
 def file_stamp(path: str | Path) -> tuple | None:
-    """Identity of a file's current version (None if absent): compare two stamps to tell
-    whether it was (re)written in between."""
+    """Identity of a file's current version (None if absent): two stamps differ if it was (re)written between."""
     try:
         st = Path(path).stat()
     except OSError:
@@ -124,8 +120,7 @@ def _maximize(direction: Any) -> bool:
 
 def collect_rows(sweep_dir: str | Path, objective: str = DEFAULT_OBJECTIVE,
                  metric_keys: Sequence[str] = SUMMARY_METRICS, maximize: bool = False) -> list[dict]:
-    """One row per job under ``sweep_dir``, best objective first; jobs without a finite
-    objective (failed, missing) follow in job order."""
+    """One row per job under ``sweep_dir``, best objective first, the ones without (failed, missing) in job order."""
     sweep_dir = Path(sweep_dir)
     rows = [_job_row(sweep_dir, j, objective, metric_keys) for j in _job_dirs(sweep_dir)]
     scored = [r for r in rows if r["objective"] is not None]  # sorted stably: ties keep job order
@@ -165,9 +160,8 @@ def write_summary(sweep_dir: str | Path, rows: list[dict], objective: str = DEFA
 
 
 class SweepSummary(Callback):
-    """Hydra callback: at the end of a multirun, write ``summary.json`` and ``summary.md``
-    (every job with its objective and ``metrics``, best first) into the sweep directory and
-    print the best job; Optuna's info messages stay off the console unless ``hydra.verbose``."""
+    """Hydra callback: at a multirun's end, write ``summary.json`` and ``summary.md`` (every job with its objective and
+    ``metrics``, best first) into the sweep dir and print the best; Optuna's info is muted unless ``hydra.verbose``."""
 
     def __init__(self, metrics: Iterable[str] = SUMMARY_METRICS) -> None:
         self.metrics = tuple(metrics)

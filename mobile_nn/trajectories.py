@@ -1,9 +1,8 @@
 """Reference trajectories, by name.
 
-A trajectory is a smooth planar curve ``p(t)``; the reference pose at sample k is
-``(x_r, y_r, theta_r)`` with theta_r the heading of the chord between successive
-samples (eq. 52), unwrapped. Every trajectory registers itself under a name so that a
-config (or a user) can ask for it by that name."""
+A trajectory is a smooth planar curve ``p(t)``; the reference pose at sample k is ``(x_r, y_r, theta_r)`` with
+theta_r the heading of the chord between successive samples (eq. 52), unwrapped. Every trajectory registers itself
+under a name so that a config (or a user) can ask for it by that name."""
 from __future__ import annotations
 
 import math
@@ -24,7 +23,6 @@ TRAJECTORIES: dict[str, type["Trajectory"]] = {}
 
 def register(name: str) -> Callable[[type], type]:
     """Class decorator: make a trajectory available as ``trajectory=<name>``."""
-
     def deco(cls):
         if name in TRAJECTORIES:
             raise ValueError(f"trajectory {name!r} registered twice")
@@ -55,8 +53,7 @@ class Reference:
 
     Attributes:
         t: (N+1,) sample times.
-        q_ext: (N+1+lookahead, 3) reference poses; the samples past N let a controller
-            look ahead at the last steps.
+        q_ext: (N+1+lookahead, 3) reference poses; the samples past N let a controller look ahead at the last steps.
         v: (N+1+lookahead-1,) linear reference speed of each chord (m/s).
         omega: same, angular reference speed (rad/s).
         Ts: sample time."""
@@ -85,9 +82,8 @@ class Trajectory:
     Args:
         period: seconds per lap (or the length unit of a non-periodic curve).
         q0: default start pose of the robot ``[x, y, theta]``.
-        difference: ``forward`` uses theta_r(k) = atan2 of q_r(k+1) - q_r(k), which makes
-            exact tracking reachable for the Euler plant; ``backward`` is eq. 52 as
-            printed (q_r(k) - q_r(k-1)), which lags by one sample."""
+        difference: ``forward`` uses theta_r(k) = atan2 of q_r(k+1) - q_r(k), which makes exact tracking reachable
+            for the Euler plant; ``backward`` is eq. 52 as printed (q_r(k) - q_r(k-1)), which lags by one sample."""
 
     period: float = 10.0
     q0: Sequence[float] | None = None
@@ -97,9 +93,8 @@ class Trajectory:
     positive: ClassVar[tuple[str, ...]] = ()
 
     def __post_init__(self):
-        # every parameter of every subclass is checked against its default: a number where
-        # that is a number, as many numbers where it is a list of numbers, a list where it
-        # is another list (a ValueError naming the key, never a TypeError from arithmetic)
+        # each parameter is checked against its default: a number for a number, as many numbers for a list of numbers,
+        # a list for another list (a ValueError naming the key, never a TypeError from arithmetic)
         for f in fields(self):
             v, d = getattr(self, f.name), (0.0,) * 3 if f.name == "q0" else f.default
             if f.name == "period" or (v is None and (f.default is None or f.name == "q0")):
@@ -140,9 +135,8 @@ class Trajectory:
         th = heading[1:] if self.difference == "forward" else heading[:-1]
         q = np.stack((x[1:-1], y[1:-1], th[: len(x) - 2]), axis=1)
         vw = chord_speeds(torch.as_tensor(q), Ts).T  # in float64, then cast like the poses
-        t = np.arange(n_steps + 1) * Ts
         as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
-        return Reference(t=as_t(t), q_ext=as_t(q), v=as_t(vw[0]), omega=as_t(vw[1]), Ts=Ts,
+        return Reference(t=as_t(np.arange(n_steps + 1) * Ts), q_ext=as_t(q), v=as_t(vw[0]), omega=as_t(vw[1]), Ts=Ts,
                          period_steps=int(round(self.period / Ts)))
 
 
@@ -151,8 +145,7 @@ class Trajectory:
 class Lemniscate(Trajectory):
     """Eq. 50-51: x = cx + ax sin(2 pi t / T), y = cy + ay sin(4 pi t / T).
 
-    Defaults are the paper's: T = 10 s, ax = 0.75, ay = 1, centre (0.75, 0), and the
-    start pose q(0) = [0.75, -0.1, pi/2]."""
+    Defaults are the paper's: T = 10 s, ax = 0.75, ay = 1, centre (0.75, 0), start pose q(0) = [0.75, -0.1, pi/2]."""
 
     period: float = 10.0
     amplitude_x: float = 0.75
@@ -227,8 +220,7 @@ class Sinusoid(Trajectory):
 @register("line")
 @dataclass(frozen=True)
 class Line(Trajectory):
-    """A straight line from ``start`` at ``speed`` along ``heading`` (rad); ``period`` only
-    sets the length of one 'period' of a run."""
+    """A straight line from ``start`` at ``speed`` along ``heading`` (rad); ``period`` only sets a run's 'period'."""
 
     period: float = 10.0
     start: Sequence[float] = (-0.2, -0.8)
@@ -244,9 +236,8 @@ class Line(Trajectory):
 @register("rounded_square")
 @dataclass(frozen=True)
 class RoundedSquare(Trajectory):
-    """A square of ``side`` with corners rounded to ``corner_radius`` (so the heading is
-    continuous), counter-clockwise at constant speed, one lap per ``period``; starts in
-    the middle of the bottom side heading +x."""
+    """A square of ``side`` with corners rounded to ``corner_radius`` (so the heading is continuous), counter-clockwise
+    at constant speed, one lap per ``period``; starts in the middle of the bottom side heading +x."""
 
     period: float = 20.0
     side: float = 1.6
@@ -284,9 +275,8 @@ class RoundedSquare(Trajectory):
 @register("waypoints")
 @dataclass(frozen=True)
 class Waypoints(Trajectory):
-    """A smooth (C1, centripetal Catmull-Rom) spline through ``points`` driven at constant
-    ``speed``; after the last point it continues along the final tangent. ``period`` is the
-    time from the first point to the last (set from the length and speed when null)."""
+    """A smooth (C1, centripetal Catmull-Rom) spline through ``points`` at constant ``speed``, then along the final
+    tangent; ``period`` is the time from the first point to the last (null: from the length and speed)."""
 
     points: Sequence[Sequence[float]] = ((0.0, -0.8), (0.8, -0.4), (1.4, 0.4), (0.6, 0.9), (0.0, 0.3))
     speed: float = 0.25
@@ -303,15 +293,14 @@ class Waypoints(Trajectory):
             raise ValueError("trajectory.points has repeated consecutive points")
         if not (is_real(self.speed) and self.speed > 0):
             raise ValueError(f"trajectory.speed must be a positive finite number, got {self.speed!r}")
-        s_tab, xy_tab = self._table()
+        s_tab, xy_tab = self._table(arr)
         if self.period is None:
             object.__setattr__(self, "period", float(s_tab[-1] / self.speed))
         super().__post_init__()
         object.__setattr__(self, "_s", s_tab)
         object.__setattr__(self, "_xy", xy_tab)
 
-    def _table(self, per_segment: int = 400):
-        p = np.asarray([list(q) for q in self.points], dtype=np.float64)
+    def _table(self, p: np.ndarray, per_segment: int = 400):
         ext = np.vstack((2 * p[0] - p[1], p, 2 * p[-1] - p[-2]))
         out = []
         for i in range(1, len(ext) - 2):
@@ -350,9 +339,9 @@ class Waypoints(Trajectory):
 @register("mixed")
 @dataclass(frozen=True)
 class Mixed(Trajectory):
-    """For training only: a random draw of trajectories (kinds and parameters) and start
-    poses, one per training robot. Member 0 is always ``first`` (by default the paper's
-    lemniscate from its start pose), so the run's tracking metrics stay comparable.
+    """For training only: a random draw of trajectories (kinds and parameters) and start poses, one per training
+    robot. Member 0 is always ``first`` (by default the paper's lemniscate from its start pose), so the run's tracking
+    metrics stay comparable.
 
     Args:
         kinds: trajectory names to draw from.
@@ -397,19 +386,16 @@ class Mixed(Trajectory):
         cls = TRAJECTORIES[kind]
         base = cls()
         f = rng.uniform(*self.scale_range)
-        T = rng.uniform(*self.period_range)
-        params = {"period": T}
-        for size in ("radius", "amplitude", "amplitude_x", "amplitude_y", "side", "corner_radius"):
-            if hasattr(base, size):
-                params[size] = getattr(base, size) * f
+        params = {"period": rng.uniform(*self.period_range)}
+        for scaled in ("radius", "amplitude", "amplitude_x", "amplitude_y", "side", "corner_radius", "speed"):
+            if hasattr(base, scaled):
+                params[scaled] = getattr(base, scaled) * f
         if hasattr(base, "direction"):
             params["direction"] = int(rng.choice([-1, 1]))
         if hasattr(base, "phase"):
             params["phase"] = float(rng.uniform(0, 2 * math.pi))
         if hasattr(base, "heading") and kind == "line":
             params["heading"] = float(rng.uniform(-math.pi, math.pi))
-        if hasattr(base, "speed"):
-            params["speed"] = base.speed * f
         if kind == "lemniscate":
             params["q0"] = None
         return cls(**params)

@@ -10,12 +10,11 @@ in the order of :func:`mobile_nn.evaluation.run_episode`. At sample k:
   true plant      q(k+1) = forward-Euler step of eq. 4 with L * (1 + scenario.mismatch.L)
   reward          r = -(dx^2 + dy^2 + wrap(dtheta)^2),  (dx, dy, dtheta) = q_r(k+1) - q(k+1)
 
-where (ex, ey, etheta) = :func:`~mobile_nn.robot.robot_frame_error` (q_r(k+1), q_meas(k))
-is the error to the *next* reference pose in the measured robot frame (etheta wrapped) and
-(v_r, omega_r) the reference's speeds over the chord q_r(k) -> q_r(k+1); the reward uses
-the TRUE pose. An episode lasts ``scenario.periods`` periods and ends by truncation (it
-never terminates). ``reset(seed=...)`` seeds the start-pose noise, the measurement noise
-and the random disturbance (``scenario.seed`` is not used): equal seeds, equal episodes."""
+where (ex, ey, etheta) = :func:`~mobile_nn.robot.robot_frame_error` (q_r(k+1), q_meas(k)) is the error to the *next*
+reference pose in the measured robot frame (etheta wrapped) and (v_r, omega_r) the reference's speeds over the chord
+q_r(k) -> q_r(k+1); the reward uses the TRUE pose. An episode lasts ``scenario.periods`` periods and ends by truncation
+(it never terminates). ``reset(seed=...)`` seeds the start-pose noise, the measurement noise and the random disturbance
+(``scenario.seed`` is not used): equal seeds, equal episodes."""
 from __future__ import annotations
 
 import dataclasses
@@ -41,13 +40,11 @@ __all__ = ["UnicycleTrackingEnv", "UnicycleTrackingVecEnv", "OBSERVATION", "SCEN
 
 #: the observation vector, in order
 OBSERVATION = ("ex", "ey", "etheta", "v_r", "omega_r")
-#: keys a scenario mapping may hold: the fields of mobile_nn.scenarios.Scenario
-#: (= conf/scenario/default.yaml without ``_target_``)
+#: keys a scenario mapping may hold: Scenario's fields (= conf/scenario/default.yaml without ``_target_``)
 SCENARIO_KEYS = tuple(f.name for f in dataclasses.fields(Scenario))
 SCENARIO_TARGET = "mobile_nn.scenarios.Scenario"
 DEFAULT_V_MAX = 2.0
-#: episode length of the defaults (one 10 s lemniscate period at Ts = 0.1 s), registered
-#: as the spec's ``max_episode_steps``
+#: episode length of the defaults (one 10 s lemniscate period at Ts = 0.1 s), the spec's ``max_episode_steps``
 DEFAULT_STEPS = 100
 RENDER_MODES = ("rgb_array", "human")
 _SEED_HIGH = 2 ** 62
@@ -211,8 +208,7 @@ class _Tracking:
         return q, act, act.measure(q[None])[0]
 
     def advance(self, acts, q: torch.Tensor, k: torch.Tensor, u_cmd: torch.Tensor):
-        """Apply the (clipped) commands through each robot's Actuation and step the true
-        plant: returns (applied u (N, 2), q(k+1) (N, 3), measured q(k+1) (N, 3))."""
+        """Commands through the Actuations, then the true plant: (applied u (N, 2), q(k+1), measured q(k+1)), N rows."""
         if self.stateless:
             u = u_cmd.clone()
             for kv in torch.unique(k).tolist():  # a step disturbance depends on k
@@ -230,8 +226,7 @@ class _Tracking:
         return obs.detach().numpy().astype(np.float32)
 
     def action(self, a, n: int) -> torch.Tensor:
-        u = torch.as_tensor(np.asarray(a, dtype=np.float64) if not isinstance(a, torch.Tensor) else a,
-                            dtype=self.dtype)
+        u = torch.as_tensor(np.asarray(a, dtype=np.float64) if not isinstance(a, torch.Tensor) else a, dtype=self.dtype)
         if u.numel() != 2 * n:
             raise ValueError(f"action must hold {n} x 2 wheel speeds (VR, VL), got shape {tuple(u.shape)}")
         u = u.reshape(n, 2)
@@ -327,24 +322,20 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
     """One robot tracking a reference trajectory under a scenario (see the module docstring).
 
     Args:
-        trajectory: a registry name (default ``lemniscate``), a config mapping
-            (``{"_target_": ..., **params}`` or ``{"name": ..., **params}``) or a
-            :class:`~mobile_nn.trajectories.Trajectory`.
-        scenario: None (nominal), a :class:`~mobile_nn.scenarios.Scenario` or a mapping of
-            its fields (``noise_std``: the pose-MEASUREMENT noise, ``v_max``: the driver's
-            wheel-speed saturation).
+        trajectory: a registry name (default ``lemniscate``), a config mapping (``{"_target_": ..., **params}`` or
+            ``{"name": ..., **params}``) or a :class:`~mobile_nn.trajectories.Trajectory`.
+        scenario: None (nominal), a :class:`~mobile_nn.scenarios.Scenario` or a mapping of its fields (``noise_std``:
+            the pose-MEASUREMENT noise, ``v_max``: the driver's wheel-speed saturation).
         Ts, L: sample time (s) and nominal wheel base (m; the true one has the mismatch).
         periods: episode length (default 1 period) when the scenario sets none; one that
             contradicts ``scenario.periods`` raises ``ValueError``.
         v_max: wheel-speed bound of the commands (m/s); commands are clipped to it.
-        start_noise: optional [sx, sy, stheta], Gaussian noise drawn on reset and added to
-            the start pose, the trajectory's ``start_pose()`` + ``scenario.q0_offset``.
-        normalize_actions: False (default): actions are wheel speeds in m/s in [-v_max,
-            v_max]^2, what the controllers output; True: [-1, 1]^2 (what RL libraries
-            expect), scaled by ``v_max``.
-        render_mode: None, ``"rgb_array"`` (``render()`` returns an (H, W, 3) uint8 frame
-            of the reference, the robot's trail and body) or ``"human"`` (a matplotlib
-            window updated every step; a warning where none can open).
+        start_noise: optional [sx, sy, stheta], Gaussian noise drawn on reset and added to the start pose, the
+            trajectory's ``start_pose()`` + ``scenario.q0_offset``.
+        normalize_actions: False (default): actions are wheel speeds in m/s in [-v_max, v_max]^2, what the controllers
+            output; True: [-1, 1]^2 (what RL libraries expect), scaled by ``v_max``.
+        render_mode: None, ``"rgb_array"`` (``render()`` returns an (H, W, 3) uint8 frame of the reference, the robot's
+            trail and body) or ``"human"`` (a matplotlib window updated every step; a warning where none can open).
 
     Attributes: ``pose`` (3,) the TRUE pose, ``measured_pose`` (3,) what the controller
     should see, ``k`` sample, ``reference`` (sampled), ``scenario``, ``true_plant``. ``info``
@@ -392,17 +383,14 @@ class UnicycleTrackingEnv(_CoreView, gym.Env):
 class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
     """``num_envs`` robots on the same reference and scenario, stepped together.
 
-    Arguments, observation, action, reward, state and infos as :class:`UnicycleTrackingEnv`,
-    with a leading batch axis N (actions may be an ndarray or a tensor). The plant steps as
-    one torch batch; each robot has its own generator and
-    :class:`~mobile_nn.scenarios.Actuation`, so ``reset(seed=s)`` makes robot i the episode
-    of a single env ``reset(seed=s + i)`` (Gymnasium's convention; a list of N seeds seeds
-    the robots one by one). Autoreset is ``next-step`` (Gymnasium's default): the step after
-    a robot's episode ended resets that robot from its own generator, ignores its action and
-    returns reward 0; its ``command``/``applied`` rows are NaN. ``max_episode_steps`` (what
-    ``gymnasium.make_vec`` passes from the registered spec; None or -1: no limit) truncates
-    longer episodes, as ``gymnasium.make``'s TimeLimit does for the single env. ``render()``
-    draws all robots in one frame."""
+    Arguments, observation, action, reward, state and infos as :class:`UnicycleTrackingEnv`, with a leading batch axis N
+    (actions may be an ndarray or a tensor). The plant steps as one torch batch; each robot has its own generator and
+    :class:`~mobile_nn.scenarios.Actuation`, so ``reset(seed=s)`` makes robot i the episode of a single env
+    ``reset(seed=s + i)`` (Gymnasium's convention; a list of N seeds seeds the robots one by one). Autoreset is
+    ``next-step`` (Gymnasium's default): the step after a robot's episode ended resets that robot from its own
+    generator, ignores its action and returns reward 0; its ``command``/``applied`` rows are NaN. ``max_episode_steps``
+    (what ``gymnasium.make_vec`` passes from the registered spec; None or -1: no limit) truncates longer episodes, as
+    ``gymnasium.make``'s TimeLimit does for the single env. ``render()`` draws all robots in one frame."""
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
