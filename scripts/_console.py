@@ -51,7 +51,7 @@ def reuse_freed_memory() -> None:
 
     By default glibc returns large freed blocks to the kernel, so each Levenberg-Marquardt
     step's tens of MB of Jacobian and intermediates come back as fresh pages that the kernel
-    must zero on first touch: about a quarter of the wall time of ``experiment=any_trajectory``.
+    must zero on first touch: about a quarter of the wall time of ``experiment=many_trajectories``.
     glibc reads these settings only when a process starts, hence the restart (the same
     process id, arguments and streams). Only on Linux with glibc; left alone when any of
     them is already set or ``MOBILE_NN_MALLOC=default``."""

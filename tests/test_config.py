@@ -92,6 +92,19 @@ def test_smooth_experiment_is_lookahead_with_its_own_weight():
     validate(smooth)
 
 
+def test_any_trajectory_experiment_is_the_default_with_the_chord_feedforward():
+    """experiment=any_trajectory trains as the default does, on the lemniscate, with the
+    feedforward output; the model node gets the robot's L and Ts by interpolation."""
+    anyt, default = _compose("experiment=any_trajectory", "robot.L=0.4"), _compose()
+    assert anyt.controller.model.feedforward is True and default.controller.model.feedforward is False
+    assert anyt.trajectory == default.trajectory
+    assert (anyt.controller.model.L, anyt.controller.model.Ts) == (0.4, default.robot.Ts)
+    for key in ("horizon", "epochs", "smoothness_weight", "restarts"):
+        assert anyt.controller[key] == default.controller[key]
+    assert anyt.dtype == default.dtype
+    validate(anyt)
+
+
 def test_paper_experiment():
     cfg = _compose("experiment=paper")
     sp, par = cfg.identification.series_parallel, cfg.identification.parallel

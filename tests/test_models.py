@@ -280,6 +280,79 @@ def test_mlp_invalid_raises(scaling, kw, key):
         MLPController(scaling, **kw)
 
 
+# ---------------------------------------------------------------- the feedforward output
+def _ff(scaling, seed=0, **kw):
+    return MLPController(scaling, generator=_gen(seed), feedforward=True, L=0.306, Ts=0.1, **kw)
+
+
+def _worst_position_error(c, traj, robot, n=100):
+    """Largest distance to the reference of a robot that starts on it, driven by ``c``."""
+    from mobile_nn.control import rollout
+
+    ref = traj.reference(n, robot.Ts, dtype=F64)
+    with torch.no_grad():
+        q = rollout(c, robot, ref.q_ext, ref.q[0], n).q
+    return float((q[:, :2] - ref.q[:, :2]).norm(dim=-1).max())
+
+
+@pytest.mark.parametrize("radius, period", [(0.8, 15.0), (0.3, 6.0), (2.5, 30.0)])
+def test_feedforward_keeps_a_robot_on_any_circle_with_any_weights(scaling, robot, radius, period):
+    """On the reference, the deadbeat command is exact and the correction vanishes, so an
+    untrained controller tracks circles it never saw (to rounding, which an untrained,
+    possibly unstable feedback amplifies); the paper's MLP with the same weights drives off."""
+    from mobile_nn.trajectories import Circle
+
+    traj = Circle(radius=radius, period=period)
+    for seed in range(3):
+        assert _worst_position_error(_ff(scaling, seed), traj, robot) < 1e-8
+        plain = MLPController(scaling, generator=_gen(seed))
+        assert _worst_position_error(plain, traj, robot) > 0.1
+
+
+def test_feedforward_correction_vanishes_only_on_the_reference(scaling):
+    """z on the reference (the error to q_r(k+1) is the next chord, straight ahead) gives
+    that chord's wheel speeds whatever the weights; a lateral error brings the network in."""
+    c, g = _ff(scaling), _gen(3)
+    ds = torch.tensor(scaling.d_scale, dtype=F64)
+    chord = torch.tensor([0.05, 0.0, 0.1], dtype=F64)  # the next chord, in the body frame
+    u_prev = torch.randn(2, generator=g, dtype=F64)
+    un = (u_prev - scaling.u_centre) / scaling.u_scale
+    z_on = torch.cat((chord / ds, chord / ds, un))
+    v, w = 0.05 / 0.1, 0.1 / 0.1
+    with torch.no_grad():
+        assert torch.allclose(c(z_on), torch.tensor([v + 0.153 * w, v - 0.153 * w], dtype=F64), atol=1e-12)
+        z_off = z_on.clone()
+        z_off[1] = 0.02 / ds[1]
+        assert not torch.allclose(c(z_off), c(z_on), atol=1e-3)
+
+
+def test_feedforward_bound_and_checkpoint(scaling, tmp_path):
+    """v_max bounds the whole command, and a checkpoint rebuilds the same controller."""
+    from mobile_nn.checkpoint import load_checkpoint, save_checkpoint
+    from mobile_nn.models import from_checkpoint
+
+    c = _ff(scaling, v_max=0.5)
+    z = 5 * torch.randn(64, 8, generator=_gen(4), dtype=F64)
+    with torch.no_grad():
+        assert float(c(z).abs().max()) <= 0.5
+        save_checkpoint(tmp_path / "c.pt", c)
+        back = from_checkpoint(load_checkpoint(tmp_path / "c.pt"))
+        assert back.feedforward and (back.L, back.Ts) == (0.306, 0.1)
+        assert torch.equal(back(z), c(z))
+
+
+@pytest.mark.parametrize("kw, key", [
+    (dict(inputs="paper"), "controller.model.feedforward"),
+    (dict(L=None), "controller.model.L"),
+    (dict(Ts=0.0), "controller.model.Ts"),
+])
+def test_feedforward_invalid_raises(scaling, kw, key):
+    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        MLPController(scaling, **{**dict(feedforward=True, L=0.306, Ts=0.1), **kw})
+    with pytest.raises(ValueError, match="controller.model.feedforward must be true or false"):
+        MLPController(scaling, feedforward="yes", L=0.306, Ts=0.1)
+
+
 def test_metadata_is_plain(scaling):
     p = ModifiedElman(scaling, generator=_gen())
     c = MLPController(scaling, generator=_gen())

@@ -119,7 +119,7 @@ def test_checkpoints_rebuild_the_models(smoke_run, rollout):
 
     pp, cp = load_checkpoint(smoke_run / "predictor.pt"), load_checkpoint(smoke_run / "controller.pt")
     sc = Scaling(**cp["metadata"]["scaling"])
-    ctrl = MLPController(sc, hidden=cp["metadata"]["hidden"], inputs=cp["metadata"]["inputs"])
+    ctrl = MLPController(sc, **{k: cp["metadata"][k] for k in ("hidden", "inputs", "feedforward", "L", "Ts")})
     load_into(ctrl, cp)
     pred = ModifiedElman(Scaling(**pp["metadata"]["scaling"]), hidden=pp["metadata"]["hidden"],
                          features=pp["metadata"]["features"])

@@ -178,6 +178,7 @@ VARIANTS = {
     # a first-order controller optimiser through the predictor (five updates)
     "adam-controller": ("controller/optimizer=adam", "controller.lr=0.015", "controller.updates_per_epoch=20"),
     # other predictors: their populations are batched too
+    "chord-feedforward": ("experiment=any_trajectory",),
     "gru": ("predictor=gru",),
     "narx": ("predictor=narx",),
 }
@@ -188,10 +189,12 @@ def test_first_updates_of_a_member_are_the_single_runs_for_other_variants(varian
     parts, rc = _setup(*VARIANTS[variant])
     tol = STEP_REL[rc.torch_dtype]
     stages = {"per-pattern-sgd": STAGES, "paper-inputs-float32": STAGES, "horizon-plant": ["controller"],
-              "adam-controller": ["controller"]}.get(
+              "adam-controller": ["controller"], "chord-feedforward": ["controller"]}.get(
         variant, ["series_parallel", "parallel"])
     for stage in stages:
         epochs, t = (1 if variant == "per-pattern-sgd" else 5), tol
+        if variant == "chord-feedforward":  # its Levenberg-Marquardt steps amplify last-bit differences
+            epochs = LM_CONTROLLER_UPDATES  # faster still (docs/known-gaps.md): the first update only
         if variant == "paper-inputs-float32" and stage == "series_parallel":
             epochs, t = 2, LM_FLOAT32_FIRST_STEP_REL
         w, h = _first_updates(parts, rc, stage, epochs=epochs)

@@ -12,6 +12,9 @@ model:
   activation: bipolar
   init_scale: 0.5
   v_max: ${..v_max}
+  feedforward: false       # true: the reference chord's wheel speeds + a learned correction that is zero on it
+  L: ${robot.L}
+  Ts: ${robot.Ts}
 v_max: null                # actuator bound (m/s): outputs pass through v_max*tanh(u/v_max), in training too
 epochs: 45                 # one epoch = one rollout along the reference, then updates_per_epoch updates
 lr: 1.0

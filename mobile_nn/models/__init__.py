@@ -14,7 +14,7 @@ __all__ = ["Controller", "Predictor", "ModifiedElman", "GRUPredictor", "NARXPred
 
 #: kind -> (class, metadata keys passed to the constructor)
 _BUILDERS = {"elman": (ModifiedElman, ("hidden", "activation", "target", "features", "name")),
-             "mlp": (MLPController, ("hidden", "inputs", "activation", "name", "v_max")),
+             "mlp": (MLPController, ("hidden", "inputs", "activation", "name", "v_max", "feedforward", "L", "Ts")),
              "gru": (GRUPredictor, ("hidden", "features", "name")),
              "narx": (NARXPredictor, ("hidden", "features", "activation", "name"))}
 

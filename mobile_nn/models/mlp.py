@@ -44,7 +44,7 @@ class MLPController(Controller):
     """netc = Vcont z - Vbc (bias input -1), hc = H(netc) bipolar, uff = Wcont hc - Wbc linear.
 
     The outputs uff1, uff2 are the wheel speeds VR, VL in scaled units; ``forward``
-    returns them in m/s.
+    returns them in m/s (with ``feedforward``, a correction to the reference's own).
 
     Args:
         scaling: unit conversions shared with the predictor.
@@ -54,14 +54,28 @@ class MLPController(Controller):
         init_scale: weights start ~ U(-init_scale, init_scale).
         generator: RNG for the initial weights.
         v_max: actuator bound (m/s): each wheel speed passes through v_max tanh(. / v_max),
-            so it holds by construction and training runs through it; None: unbounded."""
+            so it holds by construction and training runs through it; None: unbounded.
+        feedforward: ``error`` inputs only: the output is the reference chord's own wheel
+            speeds plus a feedback correction that vanishes on the reference (see
+            :meth:`forward`), so a controller trained on the lemniscate tracks other curves;
+            False: the paper's MLP, which learns the feedforward of the trajectories it was
+            trained on as well.
+        L, Ts: the robot's wheel base (m) and sample time (s), for ``feedforward``."""
 
     def __init__(self, scaling: Scaling, hidden: int = 11, inputs: str = "error",
                  activation: str = "bipolar", init_scale: float = 0.5,
                  generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
-                 name: str = "mlp", v_max: float | None = None):
+                 name: str = "mlp", v_max: float | None = None, feedforward: bool = False,
+                 L: float | None = None, Ts: float | None = None):
         super().__init__()
         self.v_max = number("controller.model.v_max", v_max, 0, strict=True, none=True)
+        if not isinstance(feedforward, bool):
+            raise ValueError(f"controller.model.feedforward must be true or false, got {feedforward!r}")
+        if feedforward and inputs != "error":
+            raise ValueError("controller.model.feedforward needs controller.model.inputs=error (the reference chord)")
+        self.feedforward = feedforward
+        self.L, self.Ts = (number(f"controller.model.{k}", v, 0, strict=True, none=not feedforward)
+                           for k, v in (("L", L), ("Ts", Ts)))
         if int(hidden) < 1:
             raise ValueError(f"controller.model.hidden must be >= 1, got {hidden!r}")
         if inputs not in INPUTS:
@@ -88,12 +102,27 @@ class MLPController(Controller):
         return error_features(q, q_ref1, q_ref2 - q_ref1, un, self.d_scale2)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        hc = self.act(linear(z, self.V) - self.Vb)
-        uff = linear(hc, self.W) - self.Wb
-        u = self.u_centre + self.u_scale * uff
+        if not self.feedforward:
+            u = self.u_centre + self.u_scale * self._net(z)
+        else:
+            # The wheel speeds that drive the next reference chord (q_r(k+1) -> q_r(k+2): v and
+            # omega from its length and turn), plus the network's feedback: the network at z
+            # minus the network where a robot on the reference would be (its error to q_r(k+1)
+            # that chord, straight ahead). A robot on a circle of any size stays on it; on
+            # other curves the chords change slowly, and the network sees only the feedback.
+            ds = self.d_scale
+            dx, dy = z[..., 3:4] * ds[0], z[..., 4:5] * ds[1]
+            # sqrt, not hypot: ONNX has no hypot, and the tiny term keeps the gradient finite at rest
+            chord = torch.sqrt(dx * dx + dy * dy + torch.finfo(z.dtype).tiny)
+            turn = (0.5 * self.L) * (z[..., 5:6] * ds[2])
+            on = cat_features((chord / ds[0], torch.zeros_like(chord), z[..., 5:6], z[..., 3:]))
+            u = cat_features((chord + turn, chord - turn)) / self.Ts + self.u_scale * (self._net(z) - self._net(on))
         return u if self.v_max is None else self.v_max * torch.tanh(u / self.v_max)
+
+    def _net(self, z: torch.Tensor) -> torch.Tensor:
+        return linear(self.act(linear(z, self.V) - self.Vb), self.W) - self.Wb
 
     def metadata(self):
         return {"kind": "mlp", "name": self.name, "hidden": self.hidden, "n_inputs": self.n_inputs,
                 "inputs": self.inputs_kind, "activation": self.act_name, "v_max": self.v_max,
-                "scaling": self.scaling.as_dict()}
+                "feedforward": self.feedforward, "L": self.L, "Ts": self.Ts, "scaling": self.scaling.as_dict()}
