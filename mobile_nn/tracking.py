@@ -94,6 +94,8 @@ class NeuralTracker(TrackingController):
                 m.to(q0.dtype)
         # every run starts from the trained weights, whatever an earlier run adapted
         self.controller.load_state_dict(self._initial)
+        if self.adapt:
+            self.controller.begin_adapting()
         # the predictor runs beside the robot only when it is needed, for adaptation
         self.policy = NeuralPolicy(self.controller, ref.q_ext, q0, self.predictor if self.adapt else None)
         if self.adapt:

@@ -309,21 +309,51 @@ def test_feedforward_keeps_a_robot_on_any_circle_with_any_weights(scaling, robot
         assert _worst_position_error(plain, traj, robot) > 0.1
 
 
+def _on_reference_input(scaling, seed=3):
+    """z of a robot on the reference, whose next chord is 5 cm with a 0.1 rad turn, and
+    that chord's wheel speeds (L = 0.306 m, Ts = 0.1 s)."""
+    ds = torch.tensor(scaling.d_scale, dtype=F64)
+    chord = torch.tensor([0.05, 0.0, 0.1], dtype=F64)  # the next chord, in the body frame
+    u_prev = torch.randn(2, generator=_gen(seed), dtype=F64)
+    un = (u_prev - scaling.u_centre) / scaling.u_scale
+    v, w = 0.05 / 0.1, 0.1 / 0.1
+    return torch.cat((chord / ds, chord / ds, un)), torch.tensor([v + 0.153 * w, v - 0.153 * w], dtype=F64)
+
+
 def test_feedforward_correction_vanishes_only_on_the_reference(scaling):
     """z on the reference (the error to q_r(k+1) is the next chord, straight ahead) gives
     that chord's wheel speeds whatever the weights; a lateral error brings the network in."""
-    c, g = _ff(scaling), _gen(3)
-    ds = torch.tensor(scaling.d_scale, dtype=F64)
-    chord = torch.tensor([0.05, 0.0, 0.1], dtype=F64)  # the next chord, in the body frame
-    u_prev = torch.randn(2, generator=g, dtype=F64)
-    un = (u_prev - scaling.u_centre) / scaling.u_scale
-    z_on = torch.cat((chord / ds, chord / ds, un))
-    v, w = 0.05 / 0.1, 0.1 / 0.1
+    c = _ff(scaling)
+    z_on, wheels = _on_reference_input(scaling)
     with torch.no_grad():
-        assert torch.allclose(c(z_on), torch.tensor([v + 0.153 * w, v - 0.153 * w], dtype=F64), atol=1e-12)
+        assert torch.allclose(c(z_on), wheels, atol=1e-12)
         z_off = z_on.clone()
-        z_off[1] = 0.02 / ds[1]
+        z_off[1] = 0.02 / scaling.d_scale[1]
         assert not torch.allclose(c(z_off), c(z_on), atol=1e-3)
+
+
+def test_adapting_can_move_the_command_on_the_reference(scaling):
+    """Once adaptation begins, the network on the reference stays at the weights it began
+    from, so changed weights move the command there (the offset a mismatch needs)."""
+    from mobile_nn.tracking import NeuralTracker
+    from mobile_nn.trajectories import Lemniscate
+
+    c = _ff(scaling)
+    z_on, wheels = _on_reference_input(scaling)
+    with torch.no_grad():
+        c.begin_adapting()
+        assert torch.allclose(c(z_on), wheels, atol=1e-12)
+        c.Wb.add_(0.1)
+        assert not torch.allclose(c(z_on), wheels, atol=1e-3)
+        fresh = _ff(scaling)
+        fresh.load_state_dict(c.state_dict())
+        assert torch.allclose(fresh(z_on), wheels, atol=1e-12)
+    ref = Lemniscate().reference(10, 0.1, dtype=F64)
+    for adapt in (False, True):
+        c = _ff(scaling)
+        NeuralTracker(c, ModifiedElman(scaling, generator=_gen()), adapt=adapt).reset(ref.q[0], ref)
+        assert len(c._pinned()) == (4 if adapt else 0)
+        assert set(c.state_dict()) == set(_ff(scaling).state_dict())  # the pinned weights are not saved
 
 
 def test_feedforward_bound_and_checkpoint(scaling, tmp_path):

@@ -107,3 +107,6 @@ class Controller(nn.Module, abc.ABC):
 
     def metadata(self) -> dict[str, Any]:
         return {}
+
+    def begin_adapting(self) -> None:
+        """Called when online adaptation starts from the current weights (nothing by default)."""

@@ -12,6 +12,8 @@ from .elman import pose_features
 
 __all__ = ["MLPController", "INPUTS", "error_features"]
 
+PINNED = ("V", "Vb", "W", "Wb")
+
 #: The 8 inputs each choice feeds the controller.
 INPUTS = {
     # Invariant to where the robot is and which way it faces, so one controller can serve
@@ -116,11 +118,24 @@ class MLPController(Controller):
             chord = torch.sqrt(dx * dx + dy * dy + torch.finfo(z.dtype).tiny)
             turn = (0.5 * self.L) * (z[..., 5:6] * ds[2])
             on = cat_features((chord / ds[0], torch.zeros_like(chord), z[..., 5:6], z[..., 3:]))
-            u = cat_features((chord + turn, chord - turn)) / self.Ts + self.u_scale * (self._net(z) - self._net(on))
+            u = (cat_features((chord + turn, chord - turn)) / self.Ts
+                 + self.u_scale * (self._net(z) - self._net(on, *self._pinned())))
         return u if self.v_max is None else self.v_max * torch.tanh(u / self.v_max)
 
-    def _net(self, z: torch.Tensor) -> torch.Tensor:
-        return linear(self.act(linear(z, self.V) - self.Vb), self.W) - self.Wb
+    def _net(self, z: torch.Tensor, V=None, Vb=None, W=None, Wb=None) -> torch.Tensor:
+        V, Vb, W, Wb = (self.V, self.Vb, self.W, self.Wb) if V is None else (V, Vb, W, Wb)
+        return linear(self.act(linear(z, V) - Vb), W) - Wb
+
+    def begin_adapting(self) -> None:
+        """With ``feedforward``, the network where a robot on the reference would be stays at
+        the weights adaptation starts from, so adaptation can move the command on the
+        reference too: the offset a mismatched plant needs, which a correction that vanishes
+        there cannot hold. (Until then, and in training, both are the current weights.)"""
+        for k in PINNED:  # buffers, so that .to() and copies take them along; not saved
+            self.register_buffer("pinned_" + k, getattr(self, k).detach().clone(), persistent=False)
+
+    def _pinned(self) -> tuple[torch.Tensor, ...]:
+        return tuple(getattr(self, "pinned_" + k) for k in PINNED) if hasattr(self, "pinned_V") else ()
 
     def metadata(self):
         return {"kind": "mlp", "name": self.name, "hidden": self.hidden, "n_inputs": self.n_inputs,
