@@ -92,16 +92,18 @@ def test_smooth_experiment_is_lookahead_with_its_own_weight():
     validate(smooth)
 
 
-def test_any_trajectory_experiment_is_the_default_with_the_chord_feedforward():
-    """experiment=any_trajectory trains as the default does, on the lemniscate, with the
-    feedforward output; the model node gets the robot's L and Ts by interpolation."""
-    anyt, default = _compose("experiment=any_trajectory", "robot.L=0.4"), _compose()
-    assert anyt.controller.model.feedforward is True and default.controller.model.feedforward is False
+def test_any_trajectory_experiment_is_lookahead_with_the_chord_feedforward():
+    """experiment=any_trajectory trains on the lemniscate, as the default does, with the
+    feedforward output and lookahead's horizon; the model node gets the robot's L and Ts."""
+    anyt, look = _compose("experiment=any_trajectory", "robot.L=0.4"), _compose("experiment=lookahead")
+    default = _compose()
+    assert anyt.controller.model.feedforward is True
+    assert default.controller.model.feedforward is False and look.controller.model.feedforward is False
     assert anyt.trajectory == default.trajectory
     assert (anyt.controller.model.L, anyt.controller.model.Ts) == (0.4, default.robot.Ts)
-    for key in ("horizon", "epochs", "smoothness_weight", "restarts"):
-        assert anyt.controller[key] == default.controller[key]
-    assert anyt.dtype == default.dtype
+    for key in ("horizon", "epochs"):
+        assert anyt.controller[key] == look.controller[key] != default.controller[key]
+    assert anyt.dtype == look.dtype == "float64"
     validate(anyt)
 
 
