@@ -1,9 +1,8 @@
 """The closed loop, and online training of the controller through a frozen model.
 
-At step k the controller maps its inputs z(k) to wheel speeds u(k); the frozen predictor
-gives q_m(k+1) = P(u(k), q(k)); the error q_r(k+1) - q_m(k+1) in the robot frame (eq. 37)
-is the loss of eq. 32, and autograd through the predictor supplies the Jacobian
-d q_m / d u of eq. 38-41. The control is then applied to the real robot.
+At step k the controller maps its inputs z(k) to wheel speeds u(k); the frozen predictor gives q_m(k+1) = P(u(k), q(k));
+the error q_r(k+1) - q_m(k+1) in the robot frame (eq. 37) is the loss of eq. 32, and autograd through the predictor
+supplies the Jacobian d q_m / d u of eq. 38-41. The control is then applied to the real robot.
 
 :func:`closed_loop` is the one closed loop: training rollouts (:func:`rollout`),
 evaluation, populations and the benchmarks all run it, and :class:`NeuralPolicy` is the one
@@ -34,10 +33,9 @@ JACOBIANS = ("predictor", "plant")
 
 @dataclass
 class Rollout:
-    """A closed-loop run: poses ``q`` (..., N+1, 3), applied ``u`` (..., N, 2), the
-    previous control each step saw, ``u_prev`` (..., N, 2), and, when a predictor ran
-    beside the robot, its one-step predictions ``q_m`` (..., N, 3) and its recurrent state
-    before each step, ``states`` (each (..., N, ...))."""
+    """A closed-loop run: poses ``q`` (..., N+1, 3), applied ``u`` (..., N, 2), the previous control each step saw,
+    ``u_prev`` (..., N, 2), and, when a predictor ran beside the robot, its one-step predictions ``q_m`` (..., N, 3) and
+    its recurrent state before each step, ``states`` (each (..., N, ...))."""
 
     q: torch.Tensor
     u: torch.Tensor
@@ -47,11 +45,10 @@ class Rollout:
 
 
 class NeuralPolicy:
-    """The paper's controller as a closed-loop policy (eq. 27-31): at step k its inputs
-    come from the measured pose q(k), the references q_r(k+1), q_r(k+2) and its own
-    previous command; with a ``predictor``, the frozen model runs beside the robot from
-    the measured poses (series-parallel), as in training. Rollouts, evaluation and the
-    step API all drive the controller through this one class.
+    """The paper's controller as a closed-loop policy (eq. 27-31): at step k its inputs come from the measured pose
+    q(k), the references q_r(k+1), q_r(k+2) and its own previous command; with a ``predictor``, the frozen model runs
+    beside the robot from the measured poses (series-parallel), as in training. Rollouts, evaluation and the step API
+    all drive the controller through this one class.
 
     Args:
         controller: the controller (any :class:`~mobile_nn.models.base.Controller`).
@@ -101,9 +98,8 @@ class Loop:
 def closed_loop(policy: Callable[[int, torch.Tensor], torch.Tensor], plant, q0: torch.Tensor, n_steps: int,
                 apply: Callable | None = None, measure: Callable | None = None, observe: Callable | None = None,
                 progress: str | None = None) -> Loop:
-    """The one closed loop: at each step k the policy commands from the measured pose, the
-    actuation turns the command into the wheel speeds the plant integrates, the plant
-    moves, and the policy may learn from what it then measures.
+    """The one closed loop: at each step k the policy commands from the measured pose, the actuation turns the command
+    into the wheel speeds the plant integrates, the plant moves, and the policy may learn from what it then measures.
 
     Args:
         policy: ``policy(k, q_measured) -> command`` (..., 2).
@@ -148,10 +144,9 @@ def rollout(controller: Controller, plant, q_ref: torch.Tensor, q0: torch.Tensor
 def model_loss(q_ref: torch.Tensor, q_m: torch.Tensor, frame: str = "exact") -> torch.Tensor:
     """Eq. 32 per step: 0.5 |e|^2 with e the robot-frame error of eq. 37.
 
-    ``exact``: the true gradient of eq. 32 (the rotation is orthogonal, so the loss is the
-    same in either frame). ``literal``: eq. 42/48 as printed, where the robot-frame ex, ey
-    multiply the world-frame output weights; implemented as a surrogate whose gradient
-    with respect to q_m is -e_robot."""
+    ``exact``: the true gradient of eq. 32 (the rotation is orthogonal, so the loss is the same in either frame).
+    ``literal``: eq. 42/48 as printed, where the robot-frame ex, ey multiply the world-frame output weights; implemented
+    as a surrogate whose gradient with respect to q_m is -e_robot."""
     e = robot_frame_error(q_ref, q_m)
     if frame == "exact":
         return 0.5 * (e ** 2).sum(-1)
@@ -177,31 +172,26 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     """Train the controller(s) online through the frozen predictor(s) (or, as an ablation,
     through the differentiable plant itself with ``jacobian='plant'``).
 
-    Each epoch drives the robots along the reference with the current weights, records
-    the predictor's context states along that path, then updates the controller on
-    ``cfg.updates_per_epoch`` consecutive chunks of the steps. ``horizon`` H > 1 replaces
-    the paper's greedy one-step loss by the loss summed over an H-step rollout of the
-    frozen model from each visited pose, the controller closing the loop on the model's
-    predictions, backpropagated through the whole rollout (``q_ref`` needs
-    ``n_steps + H + 1`` samples).
+    Each epoch drives the robots along the reference with the current weights, records the predictor's context states
+    along that path, then updates the controller on ``cfg.updates_per_epoch`` consecutive chunks of the steps.
+    ``horizon`` H > 1 replaces the paper's greedy one-step loss by the loss summed over an H-step rollout of the frozen
+    model from each visited pose, the controller closing the loop on the model's predictions, backpropagated through the
+    whole rollout (``q_ref`` needs ``n_steps + H + 1`` samples).
 
-    ``smoothness_weight`` w adds 0.5 w |du - du_ref|^2 per step (m/s) to the loss: the change of
-    command du = u(k) - u(k-1) beyond du_ref, the reference chords' own, which a perfect tracker
-    does not pay (the change from the rest input at a start is not counted). With a least-squares optimiser
-    (:class:`~mobile_nn.lm.LevenbergMarquardt`) each update is a damped Gauss-Newton step
-    on the same loss written as residuals, each robot's visited pose one sample; its
-    damping floor is a trust region, since the poses were visited with the old weights.
+    ``smoothness_weight`` w adds 0.5 w |du - du_ref|^2 per step (m/s) to the loss: the change of command du =
+    u(k) - u(k-1) beyond du_ref, the reference chords' own, which a perfect tracker does not pay (the change from the
+    rest input at a start is not counted). With a least-squares optimiser (:class:`~mobile_nn.lm.LevenbergMarquardt`)
+    each update is a damped Gauss-Newton step on the same loss written as residuals, each robot's visited pose one
+    sample; its damping floor is a trust region, since the poses were visited with the old weights.
 
-    ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss.
-    The monitored MSE of an epoch is the closed-loop tracking MSE of the first robot;
-    ``keep_best`` keeps each member's best epoch, and a member whose monitored MSE reaches
-    ``cfg.stop_at_mse`` trains no further (as its single run stops there); the stage ends
-    when every member has. ``res.model_history`` holds eq. 32's MSE.
+    ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss. The monitored MSE of an epoch
+    is the closed-loop tracking MSE of the first robot; ``keep_best`` keeps each member's best epoch, and a member whose
+    monitored MSE reaches ``cfg.stop_at_mse`` trains no further (as its single run stops there); the stage ends when
+    every member has. ``res.model_history`` holds eq. 32's MSE.
 
     Args:
         controller: the controller, or a population of them (trained in place).
-        predictor: the frozen predictor(s), paired with the controllers; None with
-            ``jacobian='plant'``.
+        predictor: the frozen predictor(s), paired with the controllers; None with ``jacobian='plant'``.
         q_ref, q0: reference poses and start poses (a population's with the member dimension in front)."""
     if frame not in FRAMES:
         raise ValueError(f"controller.frame must be one of {FRAMES}, got {frame!r}")

@@ -1,11 +1,10 @@
 """Offline identification of a predictor: series-parallel, then parallel (paper 3.1, 4).
 
-Series-parallel: the measured pose q(k) is the pose input, as beside the real robot.
-Parallel: the model's own previous output is fed back (a free run). Both minimise eq. 14
-with gradients truncated at the recurrent state (and the fed-back pose), as eq. 15-26 do:
-the states are recorded in a no-gradient pass and then treated as inputs. The trainer is
-written for one model; :func:`mobile_nn.members.call` runs it for every member of a
-population (``vmap`` over stacked weights)."""
+Series-parallel: the measured pose q(k) is the pose input, as beside the real robot. Parallel: the model's own previous
+output is fed back (a free run). Both minimise eq. 14 with gradients truncated at the recurrent state (and the fed-back
+pose), as eq. 15-26 do: the states are recorded in a no-gradient pass and then treated as inputs. The trainer is written
+for one model; :func:`mobile_nn.members.call` runs it for every member of a population (``vmap`` over stacked
+weights)."""
 from __future__ import annotations
 
 import math

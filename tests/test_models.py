@@ -352,7 +352,7 @@ def test_adapting_can_move_the_command_on_the_reference(scaling):
     for adapt in (False, True):
         c = _ff(scaling)
         NeuralTracker(c, ModifiedElman(scaling, generator=_gen()), adapt=adapt).reset(ref.q[0], ref)
-        assert len(c._pinned()) == (4 if adapt else 0)
+        assert hasattr(c, "pinned_V") == adapt
         assert set(c.state_dict()) == set(_ff(scaling).state_dict())  # the pinned weights are not saved
 
 

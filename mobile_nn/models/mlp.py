@@ -57,11 +57,9 @@ class MLPController(Controller):
         generator: RNG for the initial weights.
         v_max: actuator bound (m/s): each wheel speed passes through v_max tanh(. / v_max),
             so it holds by construction and training runs through it; None: unbounded.
-        feedforward: ``error`` inputs only: the output is the reference chord's own wheel
-            speeds plus a feedback correction that vanishes on the reference (see
-            :meth:`forward`), so a controller trained on the lemniscate tracks other curves;
-            False: the paper's MLP, which learns the feedforward of the trajectories it was
-            trained on as well.
+        feedforward: ``error`` inputs only: the output is the reference chord's own wheel speeds plus a feedback
+            correction that vanishes on the reference (see :meth:`forward`), so a controller trained on the
+            lemniscate tracks other curves; False: the paper's MLP, which learns that feedforward too.
         L, Ts: the robot's wheel base (m) and sample time (s), for ``feedforward``."""
 
     def __init__(self, scaling: Scaling, hidden: int = 11, inputs: str = "error",
@@ -107,35 +105,31 @@ class MLPController(Controller):
         if not self.feedforward:
             u = self.u_centre + self.u_scale * self._net(z)
         else:
-            # The wheel speeds that drive the next reference chord (q_r(k+1) -> q_r(k+2): v and
-            # omega from its length and turn), plus the network's feedback: the network at z
-            # minus the network where a robot on the reference would be (its error to q_r(k+1)
-            # that chord, straight ahead). A robot on a circle of any size stays on it; on
-            # other curves the chords change slowly, and the network sees only the feedback.
+            # The wheel speeds that drive the next reference chord (q_r(k+1) -> q_r(k+2): v, omega from its length
+            # and turn), plus the network at z minus the network where a robot on the reference would be (its error
+            # to q_r(k+1) that chord, straight ahead): one on a circle of any size stays on it; on other curves the
+            # chords change slowly, and the network sees only the feedback.
             ds = self.d_scale
             dx, dy = z[..., 3:4] * ds[0], z[..., 4:5] * ds[1]
             # sqrt, not hypot: ONNX has no hypot, and the tiny term keeps the gradient finite at rest
             chord = torch.sqrt(dx * dx + dy * dy + torch.finfo(z.dtype).tiny)
             turn = (0.5 * self.L) * (z[..., 5:6] * ds[2])
             on = cat_features((chord / ds[0], torch.zeros_like(chord), z[..., 5:6], z[..., 3:]))
-            u = (cat_features((chord + turn, chord - turn)) / self.Ts
-                 + self.u_scale * (self._net(z) - self._net(on, *self._pinned())))
+            pinned = tuple(getattr(self, "pinned_" + k) for k in PINNED if hasattr(self, "pinned_" + k))
+            correction = self._net(z) - self._net(on, pinned)
+            u = cat_features((chord + turn, chord - turn)) / self.Ts + self.u_scale * correction
         return u if self.v_max is None else self.v_max * torch.tanh(u / self.v_max)
 
-    def _net(self, z: torch.Tensor, V=None, Vb=None, W=None, Wb=None) -> torch.Tensor:
-        V, Vb, W, Wb = (self.V, self.Vb, self.W, self.Wb) if V is None else (V, Vb, W, Wb)
+    def _net(self, z: torch.Tensor, weights: tuple = ()) -> torch.Tensor:
+        V, Vb, W, Wb = weights or (self.V, self.Vb, self.W, self.Wb)
         return linear(self.act(linear(z, V) - Vb), W) - Wb
 
     def begin_adapting(self) -> None:
-        """With ``feedforward``, the network where a robot on the reference would be stays at
-        the weights adaptation starts from, so adaptation can move the command on the
-        reference too: the offset a mismatched plant needs, which a correction that vanishes
-        there cannot hold. (Until then, and in training, both are the current weights.)"""
+        """With ``feedforward``, the network where a robot on the reference would be stays at the weights adaptation
+        starts from, so adaptation can move the command on the reference too: the offset a mismatched plant needs,
+        which a correction that vanishes there cannot hold. (Until then, and in training, both are the current ones.)"""
         for k in PINNED:  # buffers, so that .to() and copies take them along; not saved
             self.register_buffer("pinned_" + k, getattr(self, k).detach().clone(), persistent=False)
-
-    def _pinned(self) -> tuple[torch.Tensor, ...]:
-        return tuple(getattr(self, "pinned_" + k) for k in PINNED) if hasattr(self, "pinned_V") else ()
 
     def metadata(self):
         return {"kind": "mlp", "name": self.name, "hidden": self.hidden, "n_inputs": self.n_inputs,
