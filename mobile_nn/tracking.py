@@ -94,11 +94,10 @@ class NeuralTracker(TrackingController):
                 m.to(q0.dtype)
         # every run starts from the trained weights, whatever an earlier run adapted
         self.controller.load_state_dict(self._initial)
-        if self.adapt:
-            self.controller.begin_adapting()
         # the predictor runs beside the robot only when it is needed, for adaptation
         self.policy = NeuralPolicy(self.controller, ref.q_ext, q0, self.predictor if self.adapt else None)
         if self.adapt:
+            self.controller.begin_adapting()
             opt = torch.optim.Adam if self.adapt_optimizer == "adam" else torch.optim.SGD
             self.opt = opt(self.controller.parameters(), lr=self.adapt_lr)
             self.seen = collections.deque(maxlen=self.adapt_delay + 1)  # (k, q(k), u(k-1), state) of recent steps

@@ -115,7 +115,7 @@ class MLPController(Controller):
             chord = torch.sqrt(dx * dx + dy * dy + torch.finfo(z.dtype).tiny)
             turn = (0.5 * self.L) * (z[..., 5:6] * ds[2])
             on = cat_features((chord / ds[0], torch.zeros_like(chord), z[..., 5:6], z[..., 3:]))
-            pinned = tuple(getattr(self, "pinned_" + k) for k in PINNED if hasattr(self, "pinned_" + k))
+            pinned = tuple(getattr(self, "pinned_" + k) for k in PINNED) if hasattr(self, "pinned_V") else ()
             correction = self._net(z) - self._net(on, pinned)
             u = cat_features((chord + turn, chord - turn)) / self.Ts + self.u_scale * correction
         return u if self.v_max is None else self.v_max * torch.tanh(u / self.v_max)
