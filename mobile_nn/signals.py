@@ -14,6 +14,7 @@ from typing import Sequence
 import torch
 
 from .checks import is_int, is_list, is_real, reals
+from .errors import ConfigError
 from .robot import Unicycle
 
 __all__ = ["HybridPRBS", "ExcitationData", "prbs"]
@@ -129,7 +130,7 @@ class HybridPRBS:
             blo, bhi = (torch.tensor(list(b), dtype=dtype) for b in self.box)
         while got < want:
             if trials >= self.max_trials:
-                raise RuntimeError(
+                raise ConfigError(
                     f"excitation: only {got} of {want} PRBS realisations stayed inside the box "
                     f"after {trials} trials; widen excitation.box or narrow excitation.level_range")
             m = int(self.batch) if self.box is not None else want - got

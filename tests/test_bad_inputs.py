@@ -9,6 +9,7 @@ no output (metrics.json, checkpoints) is written.
 """
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -277,6 +278,21 @@ def test_bad_input_on_the_command_line(script, override, key, cli, cli_results):
         assert names <= {".hydra", "train.log", "evaluate.log"}, names
         assert proc.returncode == 3, f"a config error left its run dir behind: {names}"
     assert not (run_dir / "metrics.json").exists()
+
+
+def test_an_excitation_the_box_cannot_hold_ends_in_one_line(tmp_path):
+    """Levels too fast for the box are found only while the data are drawn: a one-line error naming the key,
+    exit 2, and the run dir records the failure (no models, no rollout)."""
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(SCRIPTS["train"]), "experiment=smoke", "excitation.level_range=[1.5,3.0]",
+           "excitation.max_trials=40000", f"hydra.run.dir={run_dir}"]
+    proc = subprocess.run(cmd, cwd=REPO, env=train_env(), capture_output=True, text=True, timeout=180)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: excitation:") and "excitation.box" in lines[0], lines[0]
+    m = json.loads((run_dir / "metrics.json").read_text())
+    assert m["status"] == "error" and "excitation.box" in m["error"]
+    assert not list(run_dir.glob("*.pt")) and not (run_dir / "rollout.npz").exists()
 
 
 def test_hydra_full_error_shows_the_traceback(cli_results):
