@@ -7,7 +7,14 @@ import torch
 
 from .robot import wrap_angle
 
-__all__ = ["tracking_metrics"]
+__all__ = ["tracking_metrics", "tracking_terms"]
+
+
+def tracking_terms(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor):
+    """Per step, differentiably: the squared position and heading errors over k = 1..N and the change of command
+    u(k) - u(k-1) over k = 1..N-1, the terms every metric below averages."""
+    e = q_ref[1:] - q[1:]
+    return e[:, 0] ** 2 + e[:, 1] ** 2, wrap_angle(e[:, 2]) ** 2, u[1:] - u[:-1]
 
 
 def tracking_metrics(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
@@ -19,13 +26,10 @@ def tracking_metrics(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
     mean squared distance; max_position_error; heading_rmse; control_effort: mean of
     VR^2 + VL^2; control_smoothness: mean of |u(k) - u(k-1)|^2 over k = 1..N-1. With
     ``period_steps``, the same mse and position RMSE per period and for the last one."""
-    e = q_ref[1:] - q[1:]
-    ex, ey, eth = e[:, 0], e[:, 1], wrap_angle(e[:, 2])
-    d2 = ex ** 2 + ey ** 2
-    sq = d2 + eth ** 2
-    du = u[1:] - u[:-1]
+    d2, eth2, du = tracking_terms(q_ref, q, u)
+    sq = d2 + eth2
     out = {"mse": float(sq.mean()), "position_rmse": float(d2.mean().sqrt()),
-           "max_position_error": float(d2.sqrt().max()), "heading_rmse": float((eth ** 2).mean().sqrt()),
+           "max_position_error": float(d2.sqrt().max()), "heading_rmse": float(eth2.mean().sqrt()),
            "control_effort": float((u ** 2).sum(-1).mean()),
            "control_smoothness": float((du ** 2).sum(-1).mean()) if len(du) else 0.0}
     if period_steps:

@@ -44,3 +44,31 @@ def test_stop_at_mse_validation():
     for bad in (0, -1.0, float("nan"), True):
         with pytest.raises(ValueError):
             StageConfig(stop_at_mse=bad)
+
+
+def test_tracking_front_lies_below_every_controller():
+    """The open-loop optimum from q(0) is a lower bound: at its weight its objective is below Kanayama's run, more
+    weight buys smoother commands at more tracking error, and its terms are tracking_metrics'."""
+    import tracking_front
+
+    from mobile_nn.baselines import Kanayama, _lemniscate_setup, _run
+
+    plant, ref, q0 = _lemniscate_setup()
+    lo, hi = (tracking_front.optimum(w, plant, ref, q0) for w in (0.002, 0.01))
+    _, k = _run(Kanayama(), plant, ref, q0)
+    assert lo["mse"] + 0.002 * lo["smoothness"] < k["mse"] + 0.002 * k["control_smoothness"]
+    assert hi["mse"] + 0.01 * hi["smoothness"] < k["mse"] + 0.01 * k["control_smoothness"]
+    assert lo["mse"] < hi["mse"] and lo["smoothness"] > hi["smoothness"]
+
+
+def test_tracking_terms_are_the_metrics():
+    import torch
+
+    from mobile_nn.metrics import tracking_metrics, tracking_terms
+
+    g = torch.Generator().manual_seed(0)
+    q_ref, q, u = torch.randn(11, 3, generator=g), torch.randn(11, 3, generator=g), torch.randn(10, 2, generator=g)
+    d2, th2, du = tracking_terms(q_ref, q, u)
+    m = tracking_metrics(q_ref, q, u)
+    assert float((d2 + th2).mean()) == m["mse"] and float((du ** 2).sum(-1).mean()) == m["control_smoothness"]
+    assert float(th2.max()) <= torch.pi ** 2  # the heading error is wrapped
