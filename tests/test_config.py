@@ -101,10 +101,29 @@ def test_any_trajectory_experiment_is_lookahead_with_the_chord_feedforward():
     assert default.controller.model.feedforward is False and look.controller.model.feedforward is False
     assert anyt.trajectory == default.trajectory
     assert (anyt.controller.model.L, anyt.controller.model.Ts) == (0.4, default.robot.Ts)
-    for key in ("horizon", "epochs"):
-        assert anyt.controller[key] == look.controller[key] != default.controller[key]
+    assert anyt.controller.horizon == look.controller.horizon != default.controller.horizon
+    assert anyt.controller.epochs < look.controller.epochs
+    assert anyt.controller.train_robots == 2 * default.controller.train_robots
     assert anyt.dtype == look.dtype == "float64"
     validate(anyt)
+
+
+def test_any_trajectory_excitation_covers_the_start_transient():
+    """The preset's excitation spans the wheel speeds a tracker commands when it catches up from q(0) (Kanayama's
+    first command there: 2.3 m/s on the outer wheel), which the default's [-0.4, 1.4] m/s does not: a predictor
+    identified on it would extrapolate exactly where the lemniscate's tracking error is made."""
+    import torch
+
+    from mobile_nn.baselines import Kanayama, _lemniscate_setup, _run
+
+    anyt, default = _compose("experiment=any_trajectory"), _compose()
+    ep, _ = _run(Kanayama(), *_lemniscate_setup())
+    u = torch.as_tensor(ep.u)
+    lo, hi = anyt.excitation.level_range
+    assert lo <= float(u.min()) and float(u.max()) <= hi
+    assert float(u.max()) > default.excitation.level_range[1]
+    d_lo, d_hi = default.excitation.level_range
+    assert lo <= d_lo and d_hi <= hi
 
 
 def test_paper_experiment():
