@@ -13,18 +13,23 @@ populations run, under inference mode, with the predictor beside each robot:
 Models: the default config's predictor and controller at their seed-0 initial weights (the
 throughput does not depend on the weight values); the lemniscate reference; start poses
 spread around q(0). value = the faster side's robot-steps/s; target >= 20e6.
+The process runs under the memory settings of the entry points (scripts/_console.py's
+reuse_freed_memory), as a rollout inside a training run does.
 --profile: also print the top ops of one float32 rollout under torch.profiler (where the
 time goes), and record them as "profile" in the JSON.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+import _console  # noqa: E402
 from _common import REPO, machine, median, table, write_result  # noqa: E402
 
 TARGET = 20e6
@@ -102,6 +107,7 @@ def main(argv=None) -> dict:
            "raw_s": raw, "median_s": {k: median(v) for k, v in raw.items()},
            "robots": a.robots, "steps": a.steps, "repeats": a.repeats, "threads": a.threads,
            "max_abs_diff_float32_vs_float64": err, "quick": a.quick,
+           "malloc_env": {k: os.environ.get(k) for k in _console.MALLOC_ENV},
            "command": "python benchmarks/rollout_throughput.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": info}
     if a.profile:
@@ -125,4 +131,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    _console.reuse_freed_memory()  # before torch is imported: it restarts the process
     main()
