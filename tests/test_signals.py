@@ -4,6 +4,7 @@ import math
 import pytest
 import torch
 
+from mobile_nn.errors import ConfigError
 from mobile_nn.robot import Unicycle
 from mobile_nn.signals import HybridPRBS, prbs
 
@@ -125,7 +126,7 @@ def test_invalid_config_raises(kw, key):
 def test_unreachable_box_gives_clear_error(robot):
     exc = HybridPRBS(n_patterns=60, level_range=(0.5, 1.4), batch=200, max_trials=400,
                      box=((0.7, -0.15, 1.5), (0.8, -0.05, 1.7)))
-    with pytest.raises(RuntimeError, match="excitation"):
+    with pytest.raises(ConfigError, match="excitation.box"):  # a config problem: one line at the entry points
         exc.generate(robot, _gen(0))
 
 
