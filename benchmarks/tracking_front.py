@@ -21,15 +21,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from _common import machine, table, write_result  # noqa: E402
 
-from mobile_nn.baselines import _lemniscate_setup  # noqa: E402
+from mobile_nn.baselines import _feedforward, _lemniscate_setup  # noqa: E402
 from mobile_nn.metrics import tracking_metrics, tracking_terms  # noqa: E402
-from mobile_nn.robot import body_to_wheels, chord_speeds  # noqa: E402
 
 
 def optimum(lam: float, plant, ref, q0) -> dict:
     """The open-loop optimum at weight ``lam``, started from the reference chords' wheel speeds."""
     n = ref.n_steps
-    u = body_to_wheels(chord_speeds(ref.q_ext, plant.Ts), plant.L)[:n].contiguous().clone().requires_grad_(True)
+    u = _feedforward(ref, plant.L)[:n].contiguous().clone().requires_grad_(True)
     opt = torch.optim.LBFGS([u], max_iter=500, tolerance_grad=1e-12, tolerance_change=1e-15, history_size=50,
                             line_search_fn="strong_wolfe")
 

@@ -5,7 +5,7 @@ import torch
 
 from ..checks import number
 from ..layout import cat_features, linear
-from ..robot import wrap_angle
+from ..robot import body_to_wheels, wrap_angle
 from ..scaling import Scaling
 from .base import Controller, get_activation, register_scaling, uniform_
 from .elman import pose_features
@@ -113,11 +113,11 @@ class MLPController(Controller):
             dx, dy = z[..., 3:4] * ds[0], z[..., 4:5] * ds[1]
             # sqrt, not hypot: ONNX has no hypot, and the tiny term keeps the gradient finite at rest
             chord = torch.sqrt(dx * dx + dy * dy + torch.finfo(z.dtype).tiny)
-            turn = (0.5 * self.L) * (z[..., 5:6] * ds[2])
             on = cat_features((chord / ds[0], torch.zeros_like(chord), z[..., 5:6], z[..., 3:]))
             pinned = tuple(getattr(self, "pinned_" + k) for k in PINNED) if hasattr(self, "pinned_V") else ()
             correction = self._net(z) - self._net(on, pinned)
-            u = cat_features((chord + turn, chord - turn)) / self.Ts + self.u_scale * correction
+            u_chord = body_to_wheels(cat_features((chord, z[..., 5:6] * ds[2])) / self.Ts, self.L)
+            u = u_chord + self.u_scale * correction
         return u if self.v_max is None else self.v_max * torch.tanh(u / self.v_max)
 
     def _net(self, z: torch.Tensor, weights: tuple = ()) -> torch.Tensor:
