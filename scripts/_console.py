@@ -40,10 +40,11 @@ warnings.filterwarnings("ignore", message=r"\s*'hydra/launcher/joblib' is valida
                         category=UserWarning)
 
 
-#: glibc malloc settings: blocks up to 32 MB come from the heap, and freed heap memory is kept
-#: for reuse instead of being handed back to the kernel (docs/performance.md, "Memory")
-MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_TRIM_THRESHOLD_": "17179869184",
-              "MALLOC_TOP_PAD_": "536870912"}
+#: glibc malloc settings: every block comes from the heap (no mmap, whatever its size: a
+#: population's Jacobians pass glibc's 32 MB ceiling of the threshold), and freed heap memory
+#: is kept for reuse instead of being handed back to the kernel (docs/performance.md, "Memory")
+MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_MMAP_MAX_": "0",
+              "MALLOC_TRIM_THRESHOLD_": "17179869184", "MALLOC_TOP_PAD_": "536870912"}
 
 
 def reuse_freed_memory() -> None:

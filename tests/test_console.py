@@ -178,10 +178,10 @@ def test_entry_points_restart_once_with_the_malloc_settings():
                            timeout=60, check=True).stdout.splitlines()
     # the first process prints its id and restarts; the second prints it again, then the settings
     assert len(lines) == 3, f"expected exactly one restart:\n{lines}"
-    pid, again, (pid2, *values, args) = lines[0], lines[1], lines[2].split(" ", 4)
+    pid, again, (pid2, *values, args) = lines[0], lines[1], lines[2].split(" ", 1 + len(_console.MALLOC_ENV))
     assert pid == again == pid2
     assert values == list(_console.MALLOC_ENV.values()) and args == "['x=1']"
     for extra in ({"MALLOC_TOP_PAD_": "0"}, {"MOBILE_NN_MALLOC": "default"}):
         lines = subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**env, **extra}, capture_output=True,
                                text=True, timeout=60, check=True).stdout.splitlines()
-        assert len(lines) == 2 and lines[1].split()[1:4] != list(_console.MALLOC_ENV.values())
+        assert len(lines) == 2 and lines[1].split()[1:1 + len(_console.MALLOC_ENV)] != list(_console.MALLOC_ENV.values())
