@@ -69,7 +69,9 @@ def write_result(name: str, result: dict, out: str | None = None) -> Path:
     result["machine"]["loadavg_end"] = list(os.getloadavg())
     path = Path(out) if out else RESULTS / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)  # a reader never sees half a result
     return path
 
 
