@@ -2,7 +2,6 @@
 subprocess commands, JSON output."""
 from __future__ import annotations
 
-import json
 import os
 import platform
 import subprocess
@@ -11,6 +10,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from mobile_nn.checkpoint import write_json
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
@@ -68,10 +69,7 @@ def write_result(name: str, result: dict, out: str | None = None) -> Path:
     result.setdefault("machine", machine())
     result["machine"]["loadavg_end"] = list(os.getloadavg())
     path = Path(out) if out else RESULTS / f"{name}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)  # a reader never sees half a result
+    write_json(path, result)  # atomic: a reader never sees half a result
     return path
 
 
