@@ -10,7 +10,7 @@
 # at smoothness 0.0375 (Kanayama 0.0370), 1.52x NMPC under a 1.0 m/s bound, and adapting
 # online 7.9 mm under the mismatch; the docs' comparison page has the rest.
 # controller.model.feedforward=true alone, on the default's 12 s recipe: every shape within
-# 0.4 mm too and 1.08e-4, but 1.58x NMPC under the bound.
+# 0.4 mm too and 1.10e-4, but 1.60x NMPC under the bound.
 # (experiment=many_trajectories: the paper's MLP trained on a random mix of shapes.)
 dtype: float64
 excitation:
