@@ -6,7 +6,7 @@
 # The excitation reaches 2.4 m/s: catching up from q(0) takes an outer wheel to ~2.3 m/s,
 # where a predictor identified on the default's 1.4 m/s would extrapolate.
 # Over seeds 0-2 (scripts/compare.py): the circle exact, the rounded square and the
-# figure-8 within 0.6 mm, 0.85 mm from offset starts, the lemniscate at 1.02e-4 (1.08x NMPC)
+# figure-8 within 0.6 mm, 0.85 mm from offset starts, the lemniscate at 1.02e-4 (1.09x NMPC)
 # at smoothness 0.0375 (Kanayama 0.0370), 1.52x NMPC under a 1.0 m/s bound, and adapting
 # online 7.9 mm under the mismatch; the docs' comparison page has the rest.
 # controller.model.feedforward=true alone, on the default's 12 s recipe: every shape within
