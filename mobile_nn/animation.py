@@ -4,14 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
-
-from .checkpoint import atomic_write_bytes  # noqa: E402
+from .checkpoint import atomic_write_bytes
+from .plotting import new_figure
 
 __all__ = ["animate_episode"]
 
@@ -33,7 +29,9 @@ def animate_episode(ep, path: str | Path, fps: int = 20, max_frames: int = 300) 
     q, qr, L = ep.q, ep.q_ref, ep.L
     step = max(1, int(np.ceil(len(q) / max_frames)))
     frames = list(range(0, len(q), step))
-    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    from matplotlib.animation import FuncAnimation, PillowWriter  # with the first animation, as in new_figure
+
+    fig, ax = new_figure(figsize=(5.5, 5.5))
     allxy = np.vstack((q[:, :2], qr[:, :2]))
     lo, hi = allxy.min(0) - 0.3, allxy.max(0) + 0.3
     ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal")
@@ -55,6 +53,5 @@ def animate_episode(ep, path: str | Path, fps: int = 20, max_frames: int = 300) 
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)
     tmp = Path(path).with_suffix(".tmp.gif")
     anim.save(tmp, writer=PillowWriter(fps=fps))
-    plt.close(fig)
     atomic_write_bytes(path, tmp.read_bytes())
     tmp.unlink()

@@ -6,12 +6,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import matplotlib.pyplot as plt
 import numpy as np
 
 from .checkpoint import atomic_write_bytes, write_json
 from .evaluation import Episode, episode_metrics, evaluate
-from .plotting import save_figure
+from .plotting import new_figure, save_figure
 from .robot import Unicycle
 from .scenarios import Scenario
 from .tracking import TrackingController
@@ -102,7 +101,7 @@ def write_comparison(out_dir: str | Path, rows: list[dict], runs: list[dict],
     atomic_write_bytes(out / "comparison.md", (header + markdown_table(rows)).encode())
     for s in dict.fromkeys(sc for _, sc in episodes):
         eps = {c: e for (c, s2), e in episodes.items() if s2 == s}
-        fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
+        fig, ax = new_figure(1, 2, figsize=(11, 4.5))
         ref = next(iter(eps.values())).q_ref
         ax[0].plot(ref[:, 0], ref[:, 1], "k--", lw=1.5, label="reference")
         for c, e in eps.items():
@@ -117,4 +116,3 @@ def write_comparison(out_dir: str | Path, rows: list[dict], runs: list[dict],
         ax[1].legend(fontsize=6, ncol=2)
         fig.tight_layout()
         save_figure(fig, out / "figures" / f"compare_{s}.png")
-        plt.close(fig)

@@ -5,7 +5,6 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
@@ -103,7 +102,6 @@ def write_episode(out_dir: str | Path, ep: Episode, metrics: dict, logger: Logge
             png = P.save_figure(fig, out / "figures" / f"{name}.png")
             if logger is not None:
                 logger.png(f"figures/{name}", png)
-            plt.close(fig)
     if animate:
         animate_episode(ep, out / "rollout.gif")
     if logger is not None:

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
@@ -398,4 +397,3 @@ def figures(out, logger, robot, data, val, predictor, sp_history, par_history, c
     }
     for name, fig in figs.items():
         logger.png(f"figures/{name}", plotting.save_figure(fig, out / "figures" / f"{name}.png"))
-        plt.close(fig)

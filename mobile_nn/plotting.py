@@ -1,21 +1,29 @@
-"""Figures matching the paper's figures 5-11 (matplotlib, Agg backend)."""
+"""Figures matching the paper's figures 5-11 (matplotlib figures outside pyplot, PNG through Agg)."""
 from __future__ import annotations
 
 import io
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import torch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from .checkpoint import atomic_write_bytes
+from .robot import wheels_to_body, wrap_angle
 
-from .checkpoint import atomic_write_bytes  # noqa: E402
-from .robot import wheels_to_body, wrap_angle  # noqa: E402
-
-__all__ = ["excitation_figure", "predictor_figure", "mse_figure", "tracking_figure",
+__all__ = ["new_figure", "excitation_figure", "predictor_figure", "mse_figure", "tracking_figure",
            "controls_figure", "errors_figure", "save_figure"]
+
+
+def new_figure(nrows: int = 1, ncols: int = 1, figsize=None, **kw):
+    """A figure and its axes (``Figure.subplots``) on its own Agg canvas, outside pyplot: nothing to close.
+    matplotlib is imported here, at the first figure, not with the package: it is ~0.4 s of every start-up,
+    runs that draw nothing (``figures=false``, a bad input) included."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)  # without it, tight_layout draws the whole figure once more to find a renderer
+    return fig, fig.subplots(nrows, ncols, **kw)
 
 
 def save_figure(fig, path: Path) -> bytes:
@@ -30,7 +38,7 @@ def _wheels_figure(u: np.ndarray, Ts: float, L: float, titles: tuple[str, str], 
     """(a) the wheel speeds, (b) the linear and angular velocity (eq. 2-3)."""
     t = np.arange(len(u)) * Ts
     vw = wheels_to_body(torch.as_tensor(u), L).numpy()
-    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    fig, ax = new_figure(2, 1, figsize=(7, 5), sharex=True)
     curves = (((u[:, 0], "$V_R$"), (u[:, 1], "$V_L$")), ((vw[:, 0], "$V_l$ (m/s)"), (vw[:, 1], r"$V_\omega$ (rad/s)")))
     kw = {"where": "post"} if step else {}
     for a, title, pair in zip(ax, titles, curves):
@@ -52,7 +60,7 @@ def excitation_figure(u: np.ndarray, Ts: float, L: float):
 def predictor_figure(q_true: np.ndarray, q_pred: np.ndarray, Ts: float, title: str):
     """Fig. 6 / 8: predictor output against the robot for x, y and theta."""
     t = np.arange(1, len(q_true)) * Ts
-    fig, ax = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    fig, ax = new_figure(3, 1, figsize=(7, 7), sharex=True)
     for i, name in enumerate(("x (m)", "y (m)", r"$\theta$ (rad)")):
         ax[i].plot(t, q_true[1:, i], label="robot", lw=2)
         ax[i].plot(t, q_pred[:, i], "--", label="predictor")
@@ -66,7 +74,7 @@ def predictor_figure(q_true: np.ndarray, q_pred: np.ndarray, Ts: float, title: s
 
 def mse_figure(curves: dict[str, list[float]], targets: dict[str, float] | None = None):
     """Fig. 7: MSE against epoch for each training stage, log scale."""
-    fig, ax = plt.subplots(1, len(curves), figsize=(4.2 * len(curves), 3.4), squeeze=False)
+    fig, ax = new_figure(1, len(curves), figsize=(4.2 * len(curves), 3.4), squeeze=False)
     for a, (name, h) in zip(ax[0], curves.items()):
         if len(h):
             a.semilogy(np.arange(1, len(h) + 1), h)
@@ -81,7 +89,7 @@ def mse_figure(curves: dict[str, list[float]], targets: dict[str, float] | None 
 def tracking_figure(q_ref: np.ndarray, q: np.ndarray, Ts: float):
     """Fig. 9: (a) reference and actual path, (b) reference and actual heading."""
     t = np.arange(len(q)) * Ts
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4.2))
+    fig, ax = new_figure(1, 2, figsize=(10, 4.2))
     ax[0].plot(q_ref[:, 0], q_ref[:, 1], "k--", label="reference")
     ax[0].plot(q[:, 0], q[:, 1], label="robot")
     ax[0].plot(q[0, 0], q[0, 1], "o", label="start")
@@ -106,7 +114,7 @@ def errors_figure(q_ref: np.ndarray, q: np.ndarray, Ts: float):
     t = np.arange(len(q)) * Ts
     e = q_ref - q
     e[:, 2] = wrap_angle(torch.as_tensor(e[:, 2])).numpy()
-    fig, ax = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    fig, ax = new_figure(3, 1, figsize=(7, 6), sharex=True)
     for i, (name, sub) in enumerate(zip(("x error (m)", "y error (m)", r"$\theta$ error (rad)"), "abc")):
         ax[i].plot(t, e[:, i])
         ax[i].axhline(0, color="k", lw=0.5)
@@ -118,7 +126,7 @@ def errors_figure(q_ref: np.ndarray, q: np.ndarray, Ts: float):
 
 def per_period_figure(per_period_rmse: list[float]):
     """Position RMSE of each period: does the error fall while the controller adapts?"""
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, ax = new_figure(figsize=(5, 3.2))
     ax.semilogy(np.arange(1, len(per_period_rmse) + 1), per_period_rmse, "o-")
     ax.set(xlabel="period", ylabel="position RMSE (m)", title="error per period",
            xticks=np.arange(1, len(per_period_rmse) + 1))

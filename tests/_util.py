@@ -10,6 +10,9 @@ from typing import Callable
 
 REPO = Path(__file__).resolve().parents[1]
 TRAIN = REPO / "scripts" / "train.py"
+#: the shared smoke run's overrides: the README's ``predictor=elman trajectory=lemniscate``
+#: (the default groups, named) on the smoke config
+SMOKE_RUN_OVERRIDES = ("predictor=elman", "trajectory=lemniscate", "experiment=smoke")
 
 
 def train_env() -> dict:

@@ -14,14 +14,15 @@ for _p in (REPO, REPO / "tests"):
 
 import torch  # noqa: E402
 
-from _util import once_per_session, run_train  # noqa: E402
+from _util import SMOKE_RUN_OVERRIDES, once_per_session, run_train  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def smoke_run(tmp_path_factory) -> Path:
-    """One ``experiment=smoke`` run shared by the output tests; returns its run dir."""
+    """One ``experiment=smoke`` run shared by the output tests; returns its run dir. It names
+    the default groups explicitly, as the README's command does (tests/test_config.py)."""
     def make(run_dir):
-        proc = run_train(run_dir, "experiment=smoke")
+        proc = run_train(run_dir, *SMOKE_RUN_OVERRIDES)
         assert proc.returncode == 0, f"smoke run failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
         assert (run_dir / "metrics.json").is_file()
         # beside the run dir, for test_console's look at what the run printed

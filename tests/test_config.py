@@ -6,7 +6,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from _util import run_train
+from _util import SMOKE_RUN_OVERRIDES
 from mobile_nn.app import build_parts, run_config, stage_config, validate
 from mobile_nn.config import ControllerTraining, RunConfig
 from mobile_nn.errors import ConfigError
@@ -216,11 +216,11 @@ def test_build_parts_names_the_key(override, key):
 # through the scripts themselves).
 
 
-def test_explicit_defaults_run(tmp_path):
-    run_dir = tmp_path / "run"
-    proc = run_train(run_dir, "predictor=elman", "trajectory=lemniscate", "experiment=smoke")
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "Traceback" not in proc.stderr
+def test_explicit_defaults_run(smoke_run):
+    """The shared smoke run is the README's command line with the default groups named."""
+    assert {"predictor=elman", "trajectory=lemniscate"} <= set(SMOKE_RUN_OVERRIDES)
+    run_dir = smoke_run
+    assert "Traceback" not in (run_dir.parent / "stderr.txt").read_text()
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["status"] == "ok"
     assert (run_dir / "predictor.pt").is_file() and (run_dir / "controller.pt").is_file()

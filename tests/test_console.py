@@ -78,13 +78,14 @@ def test_smoke_run_console_has_no_library_logging(smoke_console):
 @pytest.fixture(scope="module")
 def forced_warning(smoke_run, tmp_path_factory):
     """scripts/evaluate.py with MPLCONFIGDIR under a file: matplotlib cannot create it, so
-    it warns on import (to stderr, were it not for the project's hold) and builds a fresh
-    font cache in a temporary dir. (``hydra.verbose`` is checked in process below.)"""
+    it warns when the first figure imports it (to stderr, were it not for the project's
+    console filter) and builds a fresh font cache in a temporary dir. (``hydra.verbose`` and
+    records held from before Hydra configures logging are checked in process below.)"""
     root = tmp_path_factory.mktemp("console")
     (root / "a_file").write_text("")
     env = {**train_env(), "MPLCONFIGDIR": str(root / "a_file" / "mpl")}
     out = root / "eval"
-    cmd = [sys.executable, str(EVAL), f"run={smoke_run}", "figures=false", "scenario.periods=0.2",
+    cmd = [sys.executable, str(EVAL), f"run={smoke_run}", "figures=true", "scenario.periods=0.2",
            "progress=false", f"hydra.run.dir={out}"]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
