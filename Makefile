@@ -18,7 +18,10 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(PY) scripts/train.py
 
+# byte-compiled first: where PYTHONDONTWRITEBYTECODE is set, each of the suite's ~80 script
+# runs would otherwise compile the package anew (~0.3 s each)
 test: $(STAMP)
+	$(PY) -m compileall -q mobile_nn scripts benchmarks tests
 	$(PY) -m pytest -q -n 2 tests
 
 paper: $(STAMP)
