@@ -2,13 +2,15 @@
 # A controller for any trajectory, trained on the lemniscate alone: its output is the
 # reference chord's own wheel speeds plus a learned feedback correction that vanishes on the
 # reference (controller.model.feedforward), so what it learns holds on other curves; with the
-# 8-step lookahead of experiment=lookahead, in float64, 16 training robots and 35 epochs.
+# 8-step lookahead of experiment=lookahead, in float64, 16 training robots, 3 initial
+# controllers tried for 10 epochs each (under the bound, 5 epochs kept one that settles in a
+# local minimum) and 25 more for the one kept: the 55 epochs the earlier 4 x 5 + 35 took.
 # The excitation reaches 2.4 m/s: catching up from q(0) takes an outer wheel to ~2.3 m/s,
 # where a predictor identified on the default's 1.4 m/s would extrapolate.
 # Over seeds 0-2 (scripts/compare.py): the circle exact, the rounded square and the
-# figure-8 within 0.6 mm, 0.85 mm from offset starts, the lemniscate at 1.02e-4 (1.09x NMPC)
-# at smoothness 0.0375 (Kanayama 0.0370), 1.52x NMPC under a 1.0 m/s bound, and adapting
-# online 7.9 mm under the mismatch; the docs' comparison page has the rest.
+# figure-8 within 0.6 mm, 0.88 mm from offset starts, the lemniscate at 1.04e-4 (1.10x NMPC)
+# at smoothness 0.0375 (Kanayama 0.0370), 1.47x NMPC under a 1.0 m/s bound, and adapting
+# online 7.1 mm under the mismatch; the docs' comparison page has the rest.
 # controller.model.feedforward=true alone, on the default's 12 s recipe: every shape within
 # 0.4 mm too and 1.10e-4, but 1.60x NMPC under the bound.
 # (experiment=many_trajectories: the paper's MLP trained on a random mix of shapes.)
@@ -20,6 +22,8 @@ controller:
   model:
     feedforward: true
   horizon: 8
-  epochs: 35
+  epochs: 25
+  restarts: 3
+  restart_epochs: 10
   train_robots: 16
   smoothness_weight: 0.006
