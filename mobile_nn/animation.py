@@ -26,11 +26,11 @@ def _body_polygons(q, L):
 
 def animate_episode(ep, path: str | Path, fps: int = 20, max_frames: int = 300) -> None:
     """Write ``path`` (a GIF) animating episode ``ep`` (an evaluation Episode)."""
+    from matplotlib.animation import FuncAnimation, PillowWriter  # with the first animation, as in new_figure
+
     q, qr, L = ep.q, ep.q_ref, ep.L
     step = max(1, int(np.ceil(len(q) / max_frames)))
     frames = list(range(0, len(q), step))
-    from matplotlib.animation import FuncAnimation, PillowWriter  # with the first animation, as in new_figure
-
     fig, ax = new_figure(figsize=(5.5, 5.5))
     allxy = np.vstack((q[:, :2], qr[:, :2]))
     lo, hi = allxy.min(0) - 0.3, allxy.max(0) + 0.3

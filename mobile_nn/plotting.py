@@ -14,14 +14,14 @@ __all__ = ["new_figure", "excitation_figure", "predictor_figure", "mse_figure", 
            "controls_figure", "errors_figure", "save_figure"]
 
 
-def new_figure(nrows: int = 1, ncols: int = 1, figsize=None, **kw):
+def new_figure(nrows: int = 1, ncols: int = 1, figsize=None, dpi=None, **kw):
     """A figure and its axes (``Figure.subplots``) on its own Agg canvas, outside pyplot: nothing to close.
-    matplotlib is imported here, at the first figure, not with the package: it is ~0.4 s of every start-up,
+    matplotlib is imported here, at the first figure, not with the package: it is ~0.3 s of every start-up,
     runs that draw nothing (``figures=false``, a bad input) included."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=figsize)
+    fig = Figure(figsize=figsize, dpi=dpi)
     FigureCanvasAgg(fig)  # without it, tight_layout draws the whole figure once more to find a renderer
     return fig, fig.subplots(nrows, ncols, **kw)
 

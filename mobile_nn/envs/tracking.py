@@ -32,6 +32,7 @@ from gymnasium.vector.utils import batch_space
 
 from ..checks import is_list, number
 from ..identification import pose_sq_error
+from ..plotting import new_figure
 from ..policy import build_trajectory
 from ..robot import Unicycle, robot_frame_error
 from ..scenarios import Scenario
@@ -100,9 +101,7 @@ class _Renderer:
     """Matplotlib frames of the reference path, the robots' true trails and their bodies."""
 
     def __init__(self, mode: str, core: "_Tracking", n: int, fps: float):
-        from matplotlib.backends.backend_agg import FigureCanvasAgg  # matplotlib only when rendering
-        from matplotlib.figure import Figure
-        from matplotlib.patches import Polygon
+        from matplotlib.patches import Polygon  # matplotlib only when rendering
 
         self.mode, self.fps, self.Ts, self.plt, self.fig = mode, fps, core.robot.Ts, None, None
         self.ref = core.ref.q_ext[:, :2].numpy()
@@ -114,10 +113,10 @@ class _Renderer:
                               "nothing will be shown. Use render_mode='rgb_array' for frames.", stacklevel=3)
                 return
             self.fig = self.plt.figure("mobile_nn tracking", figsize=(5, 5))
+            self.ax = self.fig.add_subplot()
         else:  # off-screen Agg canvas, whatever pyplot's backend is
-            self.fig = Figure(figsize=(4, 4), dpi=100)
-            FigureCanvasAgg(self.fig)
-        ax = self.ax = self.fig.add_subplot()
+            self.fig, self.ax = new_figure(figsize=(4, 4), dpi=100)
+        ax = self.ax
         ax.plot(*self.ref.T, "k--", lw=1)
         self.target, = ax.plot([], [], "kx")  # q_r(k)
         self.trails = [ax.plot([], [], lw=1.5)[0] for _ in range(n)]
