@@ -26,7 +26,7 @@ from .checkpoint import atomic_write_bytes, load_checkpoint
 from .checks import is_int, is_real, reals
 from .comparison import Case, compare, summarise, write_comparison
 from .config import DTYPES, ControllerTraining, RunConfig
-from .control import FRAMES, JACOBIANS
+from .control import FRAMES, JACOBIANS, SELECT
 from .errors import CheckpointError, ConfigError, Diverged
 from .evaluation import episode_metrics, evaluate, write_episode
 from .models import from_checkpoint
@@ -174,7 +174,8 @@ def validate(cfg: DictConfig) -> None:
           lambda v: isinstance(v, str) and v, "a name (a non-empty string)")
     for key, options in (("predictor.activation", ACTIVATIONS), ("predictor.target", ("increment", "absolute")),
                          ("controller.model.activation", ACTIVATIONS), ("controller.frame", FRAMES),
-                         ("controller.jacobian", JACOBIANS), ("controller.adapt_optimizer", ("adam", "sgd")),
+                         ("controller.jacobian", JACOBIANS), ("controller.select", SELECT),
+                         ("controller.adapt_optimizer", ("adam", "sgd")),
                          ("controller.adapt_error", ("measured", "model"))):
         _one_of(cfg, key, options)
 
@@ -189,6 +190,7 @@ def validate(cfg: DictConfig) -> None:
     _positive(cfg, "predictor.context_gain_max", "controller.v_max", optional=True)
     _positive(cfg, "checkpoint.every", "controller.adapt_delay", integer=True, zero=True, required=False)
     _positive(cfg, "controller.smoothness_weight", zero=True, required=False)
+    _positive(cfg, "controller.q0_weight", required=False)
     _need(cfg, ("predictor.alpha_range", "predictor.beta_range"), lambda v: reals(v, 2) and 0.0 <= v[0] <= v[1] <= 1.0,
           "[lo, hi] with 0 <= lo <= hi <= 1")
     _need(cfg, "controller.start_noise", lambda v: reals(v, 3) and min(v) >= 0,

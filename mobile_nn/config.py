@@ -27,6 +27,9 @@ class ControllerTraining:
         train_periods: reference periods per training rollout.
         train_robots: robots per training rollout; the first starts at q(0).
         start_noise: std of the other robots' start-pose offsets (m, m, rad).
+        q0_weight: weight in the loss of the first robot's terms (it starts at q(0)); the others' is 1.
+        select: what keep-best and the restarts compare: ``mse``, the closed-loop tracking MSE, or
+            ``objective``, that MSE + smoothness_weight x the mean squared change of command beyond the reference's.
         restarts, restart_epochs: initial controllers tried per member (1: the run's own
             draw only); the epochs they train for before the best is kept."""
 
@@ -38,6 +41,8 @@ class ControllerTraining:
     train_periods: float = 1.0
     train_robots: int = 1
     start_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    q0_weight: float = 1.0
+    select: str = "mse"
     restarts: int = 1
     restart_epochs: int = 5
 

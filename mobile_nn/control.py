@@ -25,10 +25,11 @@ from .optim import StageConfig, check_finite, is_residual_optimizer, lr_at, make
 from .robot import Unicycle, body_to_wheels, chord_speeds, robot_frame_error
 
 __all__ = ["Rollout", "rollout", "Loop", "closed_loop", "NeuralPolicy", "train_controller", "model_loss", "FRAMES",
-           "JACOBIANS"]
+           "JACOBIANS", "SELECT"]
 
 FRAMES = ("exact", "literal")
 JACOBIANS = ("predictor", "plant")
+SELECT = ("mse", "objective")  # what keep_best and the restarts compare
 
 
 @dataclass
@@ -168,7 +169,8 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                      q0: torch.Tensor, n_steps: int, cfg: StageConfig, frame: str = "exact",
                      jacobian: str = "predictor", log: Callable[[str, list[float], int], None] | None = None,
                      progress: bool = True, stage: str = "controller", checkpoint=None,
-                     horizon: int = 1, smoothness_weight: float = 0.0) -> StageResult:
+                     horizon: int = 1, smoothness_weight: float = 0.0, q0_weight: float = 1.0,
+                     select: str = "mse") -> StageResult:
     """Train the controller(s) online through the frozen predictor(s) (or, as an ablation,
     through the differentiable plant itself with ``jacobian='plant'``).
 
@@ -184,10 +186,14 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     each update is a damped Gauss-Newton step on the same loss written as residuals, each robot's visited pose one
     sample; its damping floor is a trust region, since the poses were visited with the old weights.
 
-    ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss. The monitored MSE of an epoch
-    is the closed-loop tracking MSE of the first robot; ``keep_best`` keeps each member's best epoch, and a member whose
-    monitored MSE reaches ``cfg.stop_at_mse`` trains no further (as its single run stops there); the stage ends when
-    every member has. ``res.model_history`` holds eq. 32's MSE.
+    ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss, the first robot's (the one
+    evaluated, from q(0)) weighted by ``q0_weight`` and the others' by 1. The monitored MSE of an epoch is the
+    closed-loop tracking MSE of the first robot; ``keep_best`` keeps each member's best epoch by it (``select='mse'``)
+    or by the closed-loop counterpart of the loss (``select='objective'``: that MSE + w mean_k |du(k) - du_ref(k)|^2
+    over k = 1..N-1, so a smoother epoch of nearly the same MSE wins), and a member whose monitored MSE reaches
+    ``cfg.stop_at_mse`` trains no further (as its single run stops there); the stage ends when every member has.
+    ``res.history`` holds the monitored MSE, ``res.best_mse`` the selected epoch's score, ``res.model_history``
+    eq. 32's MSE.
 
     Args:
         controller: the controller, or a population of them (trained in place).
@@ -205,6 +211,12 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         raise ValueError("controller.horizon > 1 needs controller.mode=batched")
     if not (math.isfinite(smoothness_weight) and smoothness_weight >= 0):
         raise ValueError(f"controller.smoothness_weight must be a finite number >= 0, got {smoothness_weight!r}")
+    if not (math.isfinite(q0_weight) and q0_weight > 0):
+        raise ValueError(f"controller.q0_weight must be a finite number > 0, got {q0_weight!r}")
+    if q0_weight != 1.0 and cfg.mode != "batched":
+        raise ValueError("controller.q0_weight needs controller.mode=batched")
+    if select not in SELECT:
+        raise ValueError(f"controller.select must be one of {SELECT}, got {select!r}")
     if q_ref.shape[-2] < n_steps + horizon + 1:
         raise ValueError(f"the reference has too little lookahead for controller.horizon={horizon}")
     model = predictor if jacobian == "predictor" else None
@@ -239,7 +251,12 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     def epoch_rollout(c, p, q_ref, q0):
         ro = rollout(c, plant, q_ref, q0, n_steps, predictor=p)
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
-        return ro.q, ro.u_prev, ro.states, mse
+        score = mse
+        if select == "objective":
+            u1 = _first_robot(ro.u, 2)
+            excess = u1[1:] - u1[:-1] - _first_robot(du_ref[..., 1:n_steps, :], 2)
+            score = mse + smoothness_weight * (excess ** 2).sum(-1).mean()
+        return ro.q, ro.u_prev, ro.states, mse, score
 
     def window(c, p, q_m, up, st, r_ext, d_ext, moved, n=horizon):
         """The n-step (default H) rollout of the frozen model from visited poses, the controller closing
@@ -254,23 +271,30 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             up = u
         return steps
 
-    def chunk_loss(c, p, q_m, up, st, r_ext, d_ext, moved):
-        """The H-step loss from the visited poses of one chunk, and the one-step model error."""
+    def chunk_loss(c, p, q_m, up, st, r_ext, d_ext, moved, wt):
+        """The H-step loss from the visited poses of one chunk (each weighted by ``wt``^2), and the one-step
+        model error."""
         steps = window(c, p, q_m, up, st, r_ext, d_ext, moved)
-        loss = sum(model_loss(r, qm, frame).mean() + 0.5 * smoothness_weight * (du ** 2).sum(-1).mean()
+        w2 = wt ** 2
+        loss = sum((model_loss(r, qm, frame) * w2).mean() + 0.5 * smoothness_weight * ((du ** 2).sum(-1) * w2).mean()
                    for r, qm, du in steps)
         return loss, pose_sq_error(steps[0][0], steps[0][1].detach()).mean()
 
-    def residual(c, p, q_m, up, r_ext, d_ext, moved, *st):
+    def residual(c, p, q_m, up, r_ext, d_ext, moved, wt, *st):
         """The same loss as residuals of one visited pose (or a batch of them), for a
         least-squares optimiser: 0.5 |r|^2 is :func:`chunk_loss`'s term."""
         w = smoothness_weight ** 0.5
-        return torch.cat([t for r, qm, du in window(c, p, q_m, up, st, r_ext, d_ext, moved)
-                          for t in ((robot_frame_error(r, qm), w * du) if w > 0 else (robot_frame_error(r, qm),))], -1)
+        return wt[..., None] * torch.cat(
+            [t for r, qm, du in window(c, p, q_m, up, st, r_ext, d_ext, moved)
+             for t in ((robot_frame_error(r, qm), w * du) if w > 0 else (robot_frame_error(r, qm),))], -1)
 
     lead = 1 if controller.stacked else 0
     u_ff = body_to_wheels(chord_speeds(q_ref, plant.Ts), plant.L)  # du_ref[..., m, :] = u_ff(m) - u_ff(m-1)
     du_ref = torch.cat((torch.zeros_like(u_ff[..., :1, :]), u_ff.diff(dim=-2)), -2)
+    # per robot, the square root of its weight in the loss: the first (from q(0)) q0_weight, the others 1
+    root_w = torch.ones(q0.shape[:-1], dtype=q0.dtype)
+    if q0.dim() - lead >= 2:
+        root_w[..., 0] = q0_weight ** 0.5
 
     def samples(x: torch.Tensor, core: int) -> torch.Tensor:
         """Robots and steps flattened into one axis of samples (behind the member axis)."""
@@ -287,10 +311,10 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             g["lr"] = lr_at(cfg, ep)
         if cfg.mode == "batched":
             with torch.no_grad():
-                q, u_prev, states, mse = run(epoch_rollout, q_ref, q0)
-            mse = controller.per_member(mse)
+                q, u_prev, states, mse, score = run(epoch_rollout, q_ref, q0)
+            mse, score = controller.per_member(mse), controller.per_member(score)
             active = [not s for s in stopped]
-            res.record(mse, ep, controller, cfg.keep_best, stage, active=active)
+            res.record(mse, ep, controller, cfg.keep_best, stage, active=active, score=score)
             now = reach(mse)
             for h, n in zip(res.model_history, now):
                 if n:  # the weights that scored it, before this epoch's updates
@@ -308,20 +332,22 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
                     st = tuple(s[..., idx, :] for s in states)
                     q_i, up_i = q[..., idx, :], u_prev[..., idx, :]
                     moved = (idx > 0).to(q.dtype).expand(q_i.shape[:-1])
+                    wt = root_w[..., None].expand(q_i.shape[:-1])
                     if least_squares:
                         with torch.no_grad():  # the one-step model error at the weights before the step
-                            model_sq = model_sq + run(chunk_loss, q_i, up_i, st, r_ext, d_ext, moved)[1] * len(idx)
+                            model_sq = model_sq + run(chunk_loss, q_i, up_i, st, r_ext, d_ext, moved, wt)[1] * len(idx)
                         # one reference window per sample: the shared reference broadcast over the robots
                         r_all, d_all = [x.reshape(x.shape[:lead] + (1,) * (q_i.dim() - x.dim() + 1) + x.shape[lead:])
                                         .expand(q_i.shape[:-1] + x.shape[-2:]) for x in (r_ext, d_ext)]
                         opt.step(controller, lm_residual, samples(q_i, 1), samples(up_i, 1), samples(r_all, 2),
-                                 samples(d_all, 2), samples(moved, 0), *(samples(x, 1) for x in st), frozen=through)
+                                 samples(d_all, 2), samples(moved, 0), samples(wt, 0), *(samples(x, 1) for x in st),
+                                 frozen=through)
                         continue
                     first = []  # the one-step model error at the chunk's weights before the step
 
                     def closure():
                         opt.zero_grad(set_to_none=True)
-                        loss, msq = run(chunk_loss, q_i, up_i, st, r_ext, d_ext, moved)
+                        loss, msq = run(chunk_loss, q_i, up_i, st, r_ext, d_ext, moved, wt)
                         loss.sum().backward()  # members share no weights: each gets its own gradient
                         check_finite(loss, params, stage, ep)
                         first.append(msq)

@@ -93,7 +93,8 @@ def h_step_mse(members: Members, data: ExcitationData, horizon: int = 10) -> tor
 
 @dataclass
 class StageResult:
-    """A stage's history, per member: the MSE of the weights at the start of each epoch."""
+    """A stage's history, per member: the MSE of the weights at the start of each epoch, and
+    the best epoch and its score (``best_mse``: the MSE, unless the stage selects by another)."""
 
     n: int = 1
     history: list[list[float]] = field(default_factory=list)
@@ -111,22 +112,24 @@ class StageResult:
         self.best_mse = self.best_mse or [math.inf] * self.n
 
     def record(self, mse: list[float], epoch: int, members: Members, keep: bool, stage: str,
-               active: list[bool] | None = None) -> None:
+               active: list[bool] | None = None, score: list[float] | None = None) -> None:
         """Log one epoch's MSE per member, of the weights ``members`` hold now (a snapshot
-        taken here is of exactly the weights that scored it); members not ``active`` are skipped."""
+        taken here is of exactly the weights that scored it); members not ``active`` are skipped.
+        The best epoch is the one of lowest ``score`` (default: the MSE)."""
         active = active or [True] * self.n
+        score = mse if score is None else score
         for i, v in enumerate(mse):
             who = f" (member {i})" if self.n > 1 else ""
             if active[i] and not math.isfinite(v):
                 raise Diverged(stage, epoch, f"MSE became {v}{who}")
             if active[i] and v > DIVERGED_ABOVE:
                 raise Diverged(stage, epoch, f"MSE {v:.3g} exceeded {DIVERGED_ABOVE:g} (m^2 + rad^2){who}")
-        better = [a and v < b for v, b, a in zip(mse, self.best_mse, active)]
+        better = [a and v < b for v, b, a in zip(score, self.best_mse, active)]
         for i, v in enumerate(mse):
             if active[i]:
                 self.history[i].append(v)
             if better[i]:
-                self.best_mse[i], self.best_epoch[i] = v, epoch
+                self.best_mse[i], self.best_epoch[i] = score[i], epoch
         if keep and any(better):
             mask = torch.tensor(better)
             self.best_state = members.take(self.best_state, mask) if self.best_state else members.state_dict()

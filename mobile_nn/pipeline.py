@@ -249,7 +249,7 @@ def fit_controllers(ctrls: Members, preds: Members, robot: Unicycle, ms: list[Me
     return train_controller(ctrls, preds, robot, _stack([m.ref_train.q_ext for m in ms], st),
                             _stack([m.q0_train for m in ms], st), ms[0].ref_train.n_steps, settings, frame=cc.frame,
                             jacobian=cc.jacobian, progress=cfg.progress, horizon=cc.horizon,
-                            smoothness_weight=cc.smoothness_weight, **kw)
+                            smoothness_weight=cc.smoothness_weight, q0_weight=cc.q0_weight, select=cc.select, **kw)
 
 
 def best_controllers(ms: list[Member], preds: Members, robot: Unicycle, cfg: RunConfig,

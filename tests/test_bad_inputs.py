@@ -117,6 +117,9 @@ ROWS = [
     ("train", "controller.model.feedforward=true controller.model.L=0", "controller.model.L", False),
     ("train", "controller.smoothness_weight=-0.1", "controller.smoothness_weight", False),
     ("train", "controller.smoothness_weight=inf", "controller.smoothness_weight", False),
+    ("train", "controller.q0_weight=0", "controller.q0_weight", False),
+    ("train", "controller.q0_weight=nan", "controller.q0_weight", False),
+    ("train", "controller.select=smooth", "controller.select", False),
     ("train", "identification.series_parallel.mode=per_pattern", "identification.series_parallel.optimizer",
      CLI),  # the default Levenberg-Marquardt takes whole-batch steps
     ("train", "controller.mode=foo", "controller.mode", False),

@@ -32,6 +32,8 @@ smoothness_weight: 0.005   # weight of 0.5 |du - du_ref|^2 (m/s): the change of 
 train_periods: 1
 train_robots: 8            # robots per training rollout; the first starts at q(0)
 start_noise: [0.1, 0.1, 0.3]  # std of the other robots' start-pose offsets (m, m, rad)
+q0_weight: 1               # weight in the loss of the first robot's terms (from q(0)); the others' is 1
+select: mse                # what keep_best and restarts compare: mse (closed-loop tracking MSE) | objective (+ smoothness_weight x excess change of command)
 # evaluation (scripts/evaluate.py): keep learning online through the frozen predictor
 adapt: false
 adapt_lr: 0.0003           # Adam; 0.001 tracked the nominal lemniscate 3x worse than fixed weights (8.0 mm vs 2.4)

@@ -26,4 +26,6 @@ controller:
   restarts: 3
   restart_epochs: 10
   train_robots: 16
-  smoothness_weight: 0.006
+  smoothness_weight: 0.0068
+  q0_weight: 128
+  select: objective
