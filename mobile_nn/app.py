@@ -187,10 +187,10 @@ def validate(cfg: DictConfig) -> None:
     _positive(cfg, "predictor.hidden", "controller.model.hidden", integer=True, at_most=MAX_UNITS)
     _positive(cfg, "robot.L", "robot.Ts", "controller.train_periods")
     _positive(cfg, "predictor.init_scale", "controller.model.init_scale", "controller.adapt_lr", required=False)
+    _positive(cfg, "controller.q0_weight", required=False)
     _positive(cfg, "predictor.context_gain_max", "controller.v_max", optional=True)
     _positive(cfg, "checkpoint.every", "controller.adapt_delay", integer=True, zero=True, required=False)
     _positive(cfg, "controller.smoothness_weight", zero=True, required=False)
-    _positive(cfg, "controller.q0_weight", required=False)
     _need(cfg, ("predictor.alpha_range", "predictor.beta_range"), lambda v: reals(v, 2) and 0.0 <= v[0] <= v[1] <= 1.0,
           "[lo, hi] with 0 <= lo <= hi <= 1")
     _need(cfg, "controller.start_noise", lambda v: reals(v, 3) and min(v) >= 0,

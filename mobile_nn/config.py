@@ -27,9 +27,8 @@ class ControllerTraining:
         train_periods: reference periods per training rollout.
         train_robots: robots per training rollout; the first starts at q(0).
         start_noise: std of the other robots' start-pose offsets (m, m, rad).
-        q0_weight: weight in the loss of the first robot's terms (it starts at q(0)); the others' is 1.
-        select: what keep-best and the restarts compare: ``mse``, the closed-loop tracking MSE, or
-            ``objective``, that MSE + smoothness_weight x the mean squared change of command beyond the reference's.
+        q0_weight: weight in the loss of the first robot (from q(0)); the others' is 1.
+        select: what keep-best and the restarts compare: ``mse`` (closed-loop) or ``objective`` (+ the smoothness term).
         restarts, restart_epochs: initial controllers tried per member (1: the run's own
             draw only); the epochs they train for before the best is kept."""
 

@@ -27,9 +27,7 @@ from .robot import Unicycle, body_to_wheels, chord_speeds, robot_frame_error
 __all__ = ["Rollout", "rollout", "Loop", "closed_loop", "NeuralPolicy", "train_controller", "model_loss", "FRAMES",
            "JACOBIANS", "SELECT"]
 
-FRAMES = ("exact", "literal")
-JACOBIANS = ("predictor", "plant")
-SELECT = ("mse", "objective")  # what keep_best and the restarts compare
+FRAMES, JACOBIANS, SELECT = ("exact", "literal"), ("predictor", "plant"), ("mse", "objective")
 
 
 @dataclass
@@ -122,10 +120,8 @@ def closed_loop(policy: Callable[[int, torch.Tensor], torch.Tensor], plant, q0: 
         if observe is not None:
             observe(k, q_meas, u_cmd, q_next)
         q_meas = q_next
-        qs.append(q)
-        qms.append(q_meas)
-        us.append(u)
-        ucs.append(u_cmd)
+        for steps, x in ((qs, q), (qms, q_meas), (us, u), (ucs, u_cmd)):
+            steps.append(x)
     q_all, u_all = stack_steps(qs), stack_steps(us)
     return Loop(q_all, q_all if measure is None else stack_steps(qms), u_all,
                 u_all if apply is None else stack_steps(ucs))
@@ -186,23 +182,20 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     each update is a damped Gauss-Newton step on the same loss written as residuals, each robot's visited pose one
     sample; its damping floor is a trust region, since the poses were visited with the old weights.
 
-    ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss, the first robot's (the one
-    evaluated, from q(0)) weighted by ``q0_weight`` and the others' by 1. The monitored MSE of an epoch is the
-    closed-loop tracking MSE of the first robot; ``keep_best`` keeps each member's best epoch by it (``select='mse'``)
-    or by the closed-loop counterpart of the loss (``select='objective'``: that MSE + w mean_k |du(k) - du_ref(k)|^2
-    over k = 1..N-1, so a smoother epoch of nearly the same MSE wins), and a member whose monitored MSE reaches
-    ``cfg.stop_at_mse`` trains no further (as its single run stops there); the stage ends when every member has.
-    ``res.history`` holds the monitored MSE, ``res.best_mse`` the selected epoch's score, ``res.model_history``
-    eq. 32's MSE.
+    ``q0`` may hold a batch of start poses (..., 3): every robot's steps enter the loss, the first's (from q(0)) with
+    weight ``q0_weight``. The monitored MSE of an epoch is the closed-loop tracking MSE of the first robot;
+    ``keep_best`` keeps each member's best epoch by it (``select='objective'``: by it + w mean_k |du - du_ref|^2, in
+    ``best_mse``), and a member whose monitored MSE reaches ``cfg.stop_at_mse`` trains no further (as its single run
+    stops there); the stage ends when every member has. ``res.model_history`` holds eq. 32's MSE.
 
     Args:
         controller: the controller, or a population of them (trained in place).
         predictor: the frozen predictor(s), paired with the controllers; None with ``jacobian='plant'``.
         q_ref, q0: reference poses and start poses (a population's with the member dimension in front)."""
-    if frame not in FRAMES:
-        raise ValueError(f"controller.frame must be one of {FRAMES}, got {frame!r}")
-    if jacobian not in JACOBIANS:
-        raise ValueError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")
+    for key, v, options in (("controller.frame", frame, FRAMES), ("jacobian", jacobian, JACOBIANS),
+                            ("controller.select", select, SELECT)):
+        if v not in options:
+            raise ValueError(f"{key} must be one of {options}, got {v!r}")
     if jacobian == "predictor" and predictor is None:
         raise ValueError("controller training through the predictor needs a predictor")
     if not (isinstance(horizon, int) and horizon >= 1):
@@ -211,12 +204,8 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         raise ValueError("controller.horizon > 1 needs controller.mode=batched")
     if not (math.isfinite(smoothness_weight) and smoothness_weight >= 0):
         raise ValueError(f"controller.smoothness_weight must be a finite number >= 0, got {smoothness_weight!r}")
-    if not (math.isfinite(q0_weight) and q0_weight > 0):
-        raise ValueError(f"controller.q0_weight must be a finite number > 0, got {q0_weight!r}")
-    if q0_weight != 1.0 and cfg.mode != "batched":
-        raise ValueError("controller.q0_weight needs controller.mode=batched")
-    if select not in SELECT:
-        raise ValueError(f"controller.select must be one of {SELECT}, got {select!r}")
+    if not (math.isfinite(q0_weight) and q0_weight > 0) or (q0_weight != 1.0 and cfg.mode != "batched"):
+        raise ValueError(f"controller.q0_weight must be a finite number > 0 (not 1: mode=batched), got {q0_weight!r}")
     if q_ref.shape[-2] < n_steps + horizon + 1:
         raise ValueError(f"the reference has too little lookahead for controller.horizon={horizon}")
     model = predictor if jacobian == "predictor" else None
@@ -251,11 +240,9 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     def epoch_rollout(c, p, q_ref, q0):
         ro = rollout(c, plant, q_ref, q0, n_steps, predictor=p)
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
-        score = mse
-        if select == "objective":
-            u1 = _first_robot(ro.u, 2)
-            excess = u1[1:] - u1[:-1] - _first_robot(du_ref[..., 1:n_steps, :], 2)
-            score = mse + smoothness_weight * (excess ** 2).sum(-1).mean()
+        u1 = _first_robot(ro.u, 2)  # its change of command beyond the reference's, for select='objective'
+        excess = u1[1:] - u1[:-1] - _first_robot(du_ref[..., 1:n_steps, :], 2)
+        score = mse + smoothness_weight * (excess ** 2).sum(-1).mean() if select == "objective" else mse
         return ro.q, ro.u_prev, ro.states, mse, score
 
     def window(c, p, q_m, up, st, r_ext, d_ext, moved, n=horizon):
@@ -272,8 +259,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
         return steps
 
     def chunk_loss(c, p, q_m, up, st, r_ext, d_ext, moved, wt):
-        """The H-step loss from the visited poses of one chunk (each weighted by ``wt``^2), and the one-step
-        model error."""
+        """The H-step loss from the visited poses of one chunk (weights ``wt``^2), and the one-step model error."""
         steps = window(c, p, q_m, up, st, r_ext, d_ext, moved)
         w2 = wt ** 2
         loss = sum((model_loss(r, qm, frame) * w2).mean() + 0.5 * smoothness_weight * ((du ** 2).sum(-1) * w2).mean()
@@ -291,10 +277,8 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     lead = 1 if controller.stacked else 0
     u_ff = body_to_wheels(chord_speeds(q_ref, plant.Ts), plant.L)  # du_ref[..., m, :] = u_ff(m) - u_ff(m-1)
     du_ref = torch.cat((torch.zeros_like(u_ff[..., :1, :]), u_ff.diff(dim=-2)), -2)
-    # per robot, the square root of its weight in the loss: the first (from q(0)) q0_weight, the others 1
-    root_w = torch.ones(q0.shape[:-1], dtype=q0.dtype)
-    if q0.dim() - lead >= 2:
-        root_w[..., 0] = q0_weight ** 0.5
+    root_w = torch.ones(q0.shape[:-1], dtype=q0.dtype)  # per robot, the square root of its weight in the loss
+    root_w[..., :1] = q0_weight ** 0.5 if q0.dim() - lead >= 2 else 1.0
 
     def samples(x: torch.Tensor, core: int) -> torch.Tensor:
         """Robots and steps flattened into one axis of samples (behind the member axis)."""

@@ -93,8 +93,7 @@ def h_step_mse(members: Members, data: ExcitationData, horizon: int = 10) -> tor
 
 @dataclass
 class StageResult:
-    """A stage's history, per member: the MSE of the weights at the start of each epoch, and
-    the best epoch and its score (``best_mse``: the MSE, unless the stage selects by another)."""
+    """A stage's history, per member: the MSE of the weights at the start of each epoch; the best score."""
 
     n: int = 1
     history: list[list[float]] = field(default_factory=list)
@@ -114,10 +113,8 @@ class StageResult:
     def record(self, mse: list[float], epoch: int, members: Members, keep: bool, stage: str,
                active: list[bool] | None = None, score: list[float] | None = None) -> None:
         """Log one epoch's MSE per member, of the weights ``members`` hold now (a snapshot
-        taken here is of exactly the weights that scored it); members not ``active`` are skipped.
-        The best epoch is the one of lowest ``score`` (default: the MSE)."""
-        active = active or [True] * self.n
-        score = mse if score is None else score
+        taken here is of exactly the weights that scored it; the best: lowest ``score``); not ``active``: skipped."""
+        active, score = active or [True] * self.n, mse if score is None else score
         for i, v in enumerate(mse):
             who = f" (member {i})" if self.n > 1 else ""
             if active[i] and not math.isfinite(v):

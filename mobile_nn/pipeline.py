@@ -30,7 +30,6 @@ from .members import Members, call
 from .metrics import tracking_metrics
 from .models.base import Controller, Predictor
 from .optim import StageConfig
-from .population import summarise
 from .robot import Unicycle, body_to_wheels
 from .scaling import Scaling
 from .signals import ExcitationData, HybridPRBS
@@ -346,6 +345,18 @@ def save_outputs(out: Path, predictor, controller, robot: Unicycle, ref, ro) -> 
     save_checkpoint(out / "controller.pt", controller)
     save_npz(out / "rollout.npz", t=ref.t.numpy(), q=ro.q.numpy(), q_ref=ref.q.numpy(),
              u=ro.u.numpy(), u_cmd=ro.u.numpy(), q_measured=ro.q.numpy(), Ts=robot.Ts, L=robot.L)
+
+
+def summarise(per_seed: list[dict]) -> dict:
+    """``population.<key>.mean|std|min|max`` for every finite-valued numeric metric ``tracking.*``,
+    ``predictor.*`` or ``controller.*`` (std is the population std, ddof=0)."""
+    out: dict = {}
+    for k in sorted({k for m in per_seed for k in m if k.startswith(("tracking.", "predictor.", "controller."))}):
+        vals = [m.get(k) for m in per_seed]
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+            a = np.asarray(vals, dtype=np.float64)
+            out.update({f"population.{k}.{stat}": float(getattr(a, stat)()) for stat in ("mean", "std", "min", "max")})
+    return out
 
 
 def write_population(out: Path, seeds: list[int], preds: Members, ctrls: Members, robot, ms, ros, per_seed) -> None:

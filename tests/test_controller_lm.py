@@ -107,8 +107,42 @@ def test_v_max_must_be_positive_and_finite(scaling, bad):
         MLPController(scaling, v_max=bad)
 
 
+def _params(c):
+    return parameters_to_vector(c.parameters()).detach()
+
+
+def test_q0_weight_k_is_the_first_robot_k_times(robot, scaling, lap):
+    """The first robot weighted 3 is that robot three times: Levenberg-Marquardt's steps are
+    invariant to the loss's scale, so the weights agree to rounding (and differ from weight 1)."""
+    q0 = _starts(3)
+    out = {}
+    for name, starts, w in (("weighted", q0, 3.0), ("copies", torch.cat((q0[:1], q0[:1], q0)), 1.0),
+                            ("plain", q0, 1.0)):
+        ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1))
+        _train(ctrl, robot, lap, starts, epochs=3, horizon=2, q0_weight=w)
+        out[name] = _params(ctrl)
+    assert float((out["weighted"] - out["copies"]).norm() / out["copies"].norm()) <= 1e-9
+    assert float((out["weighted"] - out["plain"]).norm() / out["plain"].norm()) > 1e-3
+
+
+def test_select_objective_scores_the_smoothness_too(robot, scaling, lap):
+    """select=objective keeps the epoch of lowest MSE + w x excess change of command: its score
+    lies above that epoch's MSE; with w = 0 it is select=mse, to the last bit."""
+    res, ps = {}, {}
+    for name, w, sel in (("objective", 0.01, "objective"), ("mse0", 0.0, "mse"), ("objective0", 0.0, "objective")):
+        ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1))
+        res[name] = _train(ctrl, robot, lap, _starts(), epochs=4, horizon=2, smoothness_weight=w, select=sel)
+        ps[name] = _params(ctrl)
+    r = res["objective"]
+    assert r.best_mse[0] > r.history[0][r.best_epoch[0]]
+    assert torch.equal(ps["objective0"], ps["mse0"])
+    assert res["objective0"].best_mse == res["mse0"].best_mse
+
+
 @pytest.mark.parametrize("kw, match", [(dict(smoothness_weight=-0.1), "smoothness_weight"),
                                        (dict(smoothness_weight=float("nan")), "smoothness_weight"),
+                                       (dict(q0_weight=0.0), "q0_weight"), (dict(q0_weight=float("inf")), "q0_weight"),
+                                       (dict(select="smooth"), "controller.select"),
                                        (dict(frame="literal"), "frame=exact")])
 def test_least_squares_rejects_what_it_cannot_minimise(robot, scaling, lap, kw, match):
     with pytest.raises(ValueError, match=match):
