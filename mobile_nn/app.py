@@ -231,6 +231,9 @@ def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
         raise ConfigError(f"{key}.{e}") from None
     if key == "controller" and sc.error_units != "network":
         raise ConfigError(f"{key}.error_units: identification stages only (the controller's loss is eq. 32's)")
+    for k in ("horizon", "q0_weight"):  # the per-pattern recipe takes one step at a time, all robots alike
+        if key == "controller" and sc.mode != "batched" and cfg.controller.get(k, 1) != 1:
+            raise ConfigError(f"controller.{k}={cfg.controller[k]!r}: needs controller.mode=batched, not {sc.mode}")
     if key == "controller" and sc.patience is not None:
         raise ConfigError(f"{key}.patience: identification stages only (the controller stops at stop_at_mse)")
     if sc.gradient == "full" and sc.mode != "batched":

@@ -27,8 +27,7 @@ class ControllerTraining:
         train_periods: reference periods per training rollout.
         train_robots: robots per training rollout; the first starts at q(0).
         start_noise: std of the other robots' start-pose offsets (m, m, rad).
-        q0_weight: weight in the loss of the first robot (from q(0)); the others' is 1.
-        select: what keep-best and the restarts compare: ``mse`` (closed-loop) or ``objective`` (+ the smoothness term).
+        q0_weight, select: the weight in the loss of the first robot (from q(0)); what keep-best compares.
         restarts, restart_epochs: initial controllers tried per member (1: the run's own
             draw only); the epochs they train for before the best is kept."""
 

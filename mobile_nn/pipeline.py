@@ -348,8 +348,7 @@ def save_outputs(out: Path, predictor, controller, robot: Unicycle, ref, ro) -> 
 
 
 def summarise(per_seed: list[dict]) -> dict:
-    """``population.<key>.mean|std|min|max`` for every finite-valued numeric metric ``tracking.*``,
-    ``predictor.*`` or ``controller.*`` (std is the population std, ddof=0)."""
+    """``population.<key>.mean|std|min|max`` (ddof=0) of numeric ``tracking.*``, ``predictor.*``, ``controller.*``."""
     out: dict = {}
     for k in sorted({k for m in per_seed for k in m if k.startswith(("tracking.", "predictor.", "controller."))}):
         vals = [m.get(k) for m in per_seed]

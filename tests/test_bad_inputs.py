@@ -120,6 +120,10 @@ ROWS = [
     ("train", "controller.q0_weight=0", "controller.q0_weight", False),
     ("train", "controller.q0_weight=nan", "controller.q0_weight", False),
     ("train", "controller.select=smooth", "controller.select", False),
+    # the per-pattern recipe steps one robot-step at a time: no lookahead, no weighted start
+    ("train", "controller.mode=per_pattern controller/optimizer=sgd", "controller.horizon", False),
+    ("train", "controller.mode=per_pattern controller/optimizer=sgd controller.horizon=1 controller.q0_weight=2",
+     "controller.q0_weight", False),
     ("train", "identification.series_parallel.mode=per_pattern", "identification.series_parallel.optimizer",
      CLI),  # the default Levenberg-Marquardt takes whole-batch steps
     ("train", "controller.mode=foo", "controller.mode", False),

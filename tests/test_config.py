@@ -105,6 +105,9 @@ def test_any_trajectory_experiment_is_lookahead_with_the_chord_feedforward():
     assert anyt.controller.epochs < look.controller.epochs
     assert anyt.controller.train_robots == 2 * default.controller.train_robots
     assert anyt.dtype == look.dtype == "float64"
+    # the start from q(0) weighs more, and keep-best scores the smoothness too; the default keeps the paper's choice
+    assert anyt.controller.q0_weight > default.controller.q0_weight == 1
+    assert (anyt.controller.select, default.controller.select) == ("objective", "mse")
     validate(anyt)
 
 

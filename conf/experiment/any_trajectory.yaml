@@ -7,10 +7,14 @@
 # local minimum) and 25 more for the one kept: the 55 epochs the earlier 4 x 5 + 35 took.
 # The excitation reaches 2.4 m/s: catching up from q(0) takes an outer wheel to ~2.3 m/s,
 # where a predictor identified on the default's 1.4 m/s would extrapolate.
-# Over seeds 0-2 (scripts/compare.py): the circle exact, the rounded square and the
-# figure-8 within 0.6 mm, 0.88 mm from offset starts, the lemniscate at 1.04e-4 (1.10x NMPC)
-# at smoothness 0.0375 (Kanayama 0.0370), 1.47x NMPC under a 1.0 m/s bound, and adapting
-# online 7.1 mm under the mismatch; the docs' comparison page has the rest.
+# The robot that starts at q(0) weighs 128 in the loss (the other 15, spread around it,
+# regularise), and keep-best and the restarts compare the closed-loop MSE plus the
+# change-of-command term (select: objective), so of epochs that track alike the smoother is
+# kept: smoothness as Kanayama's without the narrow starts that cost the bound.
+# Over seeds 0-2 (scripts/compare.py): the lemniscate at 1.049e-4 (1.11x NMPC) at
+# smoothness 0.03694 (Kanayama 0.03698), the circle exact, the rounded square 1.1 mm and the
+# figure-8 0.6 mm off, 0.68 / 0.65 mm from offset starts, 1.48x NMPC under a 1.0 m/s bound,
+# and adapting online 8.1 mm under the mismatch; the docs' comparison page has the rest.
 # controller.model.feedforward=true alone, on the default's 12 s recipe: every shape within
 # 0.4 mm too and 1.10e-4, but 1.60x NMPC under the bound.
 # (experiment=many_trajectories: the paper's MLP trained on a random mix of shapes.)
