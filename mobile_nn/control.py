@@ -237,7 +237,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             res.target_reached_unix = time.time()  # wall clock, for benchmarks/time_to_target.py
         return now
 
-    def epoch_rollout(c, p, q_ref, q0):
+    def epoch_rollout(c, p, q_ref, q0, du_ref):
         ro = rollout(c, plant, q_ref, q0, n_steps, predictor=p)
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
         u1 = _first_robot(ro.u, 2)  # its change of command beyond the reference's, for select='objective'
@@ -295,7 +295,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
             g["lr"] = lr_at(cfg, ep)
         if cfg.mode == "batched":
             with torch.no_grad():
-                q, u_prev, states, mse, score = run(epoch_rollout, q_ref, q0)
+                q, u_prev, states, mse, score = run(epoch_rollout, q_ref, q0, du_ref)
             mse, score = controller.per_member(mse), controller.per_member(score)
             active = [not s for s in stopped]
             res.record(mse, ep, controller, cfg.keep_best, stage, active=active, score=score)
