@@ -278,7 +278,7 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     u_ff = body_to_wheels(chord_speeds(q_ref, plant.Ts), plant.L)  # du_ref[..., m, :] = u_ff(m) - u_ff(m-1)
     du_ref = torch.cat((torch.zeros_like(u_ff[..., :1, :]), u_ff.diff(dim=-2)), -2)
     root_w = torch.ones(q0.shape[:-1], dtype=q0.dtype)  # per robot, the square root of its weight in the loss
-    root_w[..., :1] = q0_weight ** 0.5 if q0.dim() - lead >= 2 else 1.0
+    torch.atleast_1d(root_w)[..., :1] = q0_weight ** 0.5 if q0.dim() - lead >= 2 else 1.0  # a view, also of a 0-d
 
     def samples(x: torch.Tensor, core: int) -> torch.Tensor:
         """Robots and steps flattened into one axis of samples (behind the member axis)."""
