@@ -231,8 +231,8 @@ def stage_config(cfg: DictConfig, key: str, population: int = 1) -> StageConfig:
         raise ConfigError(f"{key}.{e}") from None
     if key == "controller" and sc.error_units != "network":
         raise ConfigError(f"{key}.error_units: identification stages only (the controller's loss is eq. 32's)")
-    for k in ("horizon", "q0_weight"):  # the per-pattern recipe takes one step at a time, all robots alike
-        if key == "controller" and sc.mode != "batched" and cfg.controller.get(k, 1) != 1:
+    for k in ("horizon", "q0_weight") if key == "controller" and sc.mode != "batched" else ():  # per-pattern: 1 step
+        if cfg.controller.get(k, 1) != 1:
             raise ConfigError(f"controller.{k}={cfg.controller[k]!r}: needs controller.mode=batched, not {sc.mode}")
     if key == "controller" and sc.patience is not None:
         raise ConfigError(f"{key}.patience: identification stages only (the controller stops at stop_at_mse)")
