@@ -20,8 +20,7 @@ def _body_polygons(q, L):
     chassis = np.array([[-0.35 * length, -half_w], [0.65 * length, -half_w * 0.6], [0.65 * length, half_w * 0.6],
                         [-0.35 * length, half_w]])
     wheel = np.array([[-0.12 * L, -0.03 * L], [0.12 * L, -0.03 * L], [0.12 * L, 0.03 * L], [-0.12 * L, 0.03 * L]])
-    shapes = [chassis, wheel + [0, half_w + 0.03 * L], wheel - [0, half_w + 0.03 * L]]
-    return [s @ R.T + [x, y] for s in shapes]
+    return [s @ R.T + [x, y] for s in (chassis, wheel + [0, half_w + 0.03 * L], wheel - [0, half_w + 0.03 * L])]
 
 
 def animate_episode(ep, path: str | Path, fps: int = 20, max_frames: int = 300) -> None:

@@ -177,8 +177,7 @@ class NMPC(TrackingController):
             dth = ca.atan2(ca.sin(d[2]), ca.cos(d[2]))
             scale = w["w_terminal"] if j == H - 1 else 1.0
             res += [math.sqrt(scale * w["w_pos"]) * d[:2], math.sqrt(scale * w["w_theta"]) * dth,
-                    math.sqrt(w["w_u"]) * (u - u_ff[:, j]),
-                    math.sqrt(w["w_du"]) * ((u - u_ff[:, j]) - d_prev)]
+                    math.sqrt(w["w_u"]) * (u - u_ff[:, j]), math.sqrt(w["w_du"]) * ((u - u_ff[:, j]) - d_prev)]
             d_prev = u - u_ff[:, j]
         r, x, P = ca.vertcat(*res), ca.vec(U), ca.vertcat(q0, ca.vec(q_ref), ca.vec(u_ff), d_last)
         nlp = {"x": x, "p": P, "f": ca.sumsqr(r)}
@@ -201,9 +200,8 @@ class NMPC(TrackingController):
                 # 2 Jr^T Jr: positive semi-definite by construction
                 lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 0)
                 Jr = ca.jacobian(r, x)
-                opts["hess_lag"] = ca.Function(
-                    "nlp_hess_l", [x, P, lam_f, lam_g], [lam_f * 2 * ca.mtimes(Jr.T, Jr)],
-                    ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+                opts["hess_lag"] = ca.Function("nlp_hess_l", [x, P, lam_f, lam_g], [lam_f * 2 * ca.mtimes(Jr.T, Jr)],
+                                               ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
             self._solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
         bound = math.inf if self.v_max is None else self.v_max
         self._lbx, self._ubx = np.full(2 * H, -bound), np.full(2 * H, bound)
@@ -212,18 +210,15 @@ class NMPC(TrackingController):
     def reset(self, q0: torch.Tensor, ref: Reference) -> None:
         super().reset(q0, ref)
         if abs(ref.Ts - self.Ts) > 1e-12:
-            raise ConfigError(f"controller.tracker.Ts={self.Ts} does not match the reference's "
-                              f"sample time {ref.Ts}")
+            raise ConfigError(f"controller.tracker.Ts={self.Ts} does not match the reference's sample time {ref.Ts}")
         self.solve_times, self.solve_cpu_times = [], []
         n = int(np.prod(q0.shape[:-1]))
         # reference poses (B, M, 3) and feedforward (B, M-1, 2) per robot (shared or batched)
-        rq = ref.q_ext.detach().cpu().double().numpy()
-        ru = _feedforward(ref, self.L).detach().cpu().double().numpy()
-        rq, ru = rq.reshape(-1, *rq.shape[-2:]), ru.reshape(-1, *ru.shape[-2:])
+        rq, ru = (a.detach().cpu().double().numpy().reshape(-1, *a.shape[-2:])
+                  for a in (ref.q_ext, _feedforward(ref, self.L)))
         if rq.shape[0] not in (1, n):
             raise ValueError(f"NMPC: {rq.shape[0]} references for {n} robots")
-        self._ref_q = np.broadcast_to(rq, (n,) + rq.shape[1:])
-        self._ref_u = np.broadcast_to(ru, (n,) + ru.shape[1:])
+        self._ref_q, self._ref_u = (np.broadcast_to(a, (n,) + a.shape[1:]) for a in (rq, ru))
         # warm starts (B, H, 2): the clipped feedforward, before the first solve
         self._U = np.stack([self._clip(self._window(self._ref_u[b], 0, self.H)) for b in range(n)])
         self._d_last = np.zeros((n, 2))  # no correction before k = 0

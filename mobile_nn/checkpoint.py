@@ -97,8 +97,7 @@ def load_into(model: torch.nn.Module, payload: dict, path="checkpoint") -> None:
     if not isinstance(sd, dict):
         raise CheckpointError(f"{path} is not a mobile-nn checkpoint (no state_dict)")
     own = model.state_dict()
-    missing = sorted(set(own) - set(sd))
-    unexpected = sorted(set(sd) - set(own))
+    missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
     if missing or unexpected:
         raise CheckpointError(f"{path} does not fit the model: missing {missing}, unexpected {unexpected}")
     not_tensors = sorted(k for k, v in sd.items() if not isinstance(v, torch.Tensor))
@@ -128,9 +127,7 @@ class StageCheckpoint:
         self.path, self.every, self.resume, self.kill_after = Path(path), int(every), resume, kill_after
 
     def load(self) -> dict | None:
-        if not (self.resume and self.path.is_file()):
-            return None
-        return load_checkpoint(self.path)
+        return load_checkpoint(self.path) if self.resume and self.path.is_file() else None
 
     def restore(self, model, opt, res) -> int:
         """Load saved progress into model/optimizer/result; return the first epoch to run."""

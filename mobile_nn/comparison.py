@@ -46,8 +46,7 @@ def compare(controllers: dict[str, Callable[[int, Case], TrackingController]], c
         for name, factory in controllers.items():
             for seed in seeds:
                 sc = Scenario(**{**case.scenario.__dict__, "seed": int(seed)})
-                tracker = factory(seed, case)
-                ep = evaluate(tracker, plant, case.trajectory, sc)
+                ep = evaluate(factory(seed, case), plant, case.trajectory, sc)
                 m = episode_metrics(ep)
                 runs.append({"controller": name, "scenario": case.name, "seed": seed, **m})
                 if seed == seeds[0]:
@@ -66,8 +65,7 @@ def summarise(runs: list[dict]) -> list[dict]:
                "status": "ok" if all(r["status"] == "ok" for r in sel) else "diverged"}
         for short, key in METRICS.items():
             v = np.array([float(r[key]) for r in sel])
-            row[f"{short}_mean"] = float(v.mean())
-            row[f"{short}_std"] = float(v.std())
+            row[f"{short}_mean"], row[f"{short}_std"] = float(v.mean()), float(v.std())
         row["per_period_position_rmse_mean"] = np.mean(
             [r["tracking.per_period_position_rmse"] for r in sel], axis=0).tolist()
         rows.append(row)

@@ -130,10 +130,7 @@ class LevenbergMarquardt:
         theta = {k: v.detach() for k, v in {**members.params, **members.buffers}.items()}
         fixed = {f"m.{i + 1}.{k}": v.detach() for i, f in enumerate(frozen)
                  for k, v in {**f.params, **f.buffers}.items()}
-        if members.stacked:
-            out, self.lam, loss = vmap(update)(theta, fixed, self.lam, *args)
-        else:
-            out, self.lam, loss = update(theta, fixed, self.lam, *args)
+        out, self.lam, loss = (vmap(update) if members.stacked else update)(theta, fixed, self.lam, *args)
         for k in names:
             members.params[k].copy_(out[k])
         return loss

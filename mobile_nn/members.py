@@ -47,11 +47,10 @@ class Members:
         self.n = len(models)
         self.module = models[0] if not self.stacked else copy.deepcopy(models[0])
         if self.stacked:
-            params, buffers = stack_module_state(models)
+            params, self.buffers = stack_module_state(models)
             # stack_module_state's leaves follow each member's requires_grad
             self.params = {k: v.detach().requires_grad_(models[0].get_parameter(k).requires_grad)
                            for k, v in params.items()}
-            self.buffers = buffers
         else:
             self.params, self.buffers = dict(self.module.named_parameters()), dict(self.module.named_buffers())
 

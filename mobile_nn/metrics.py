@@ -17,8 +17,7 @@ def tracking_terms(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor):
     return e[:, 0] ** 2 + e[:, 1] ** 2, wrap_angle(e[:, 2]) ** 2, u[1:] - u[:-1]
 
 
-def tracking_metrics(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
-                     period_steps: int | None = None) -> dict:
+def tracking_metrics(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor, period_steps: int | None = None) -> dict:
     """Metrics over k = 1..N of a run with reference ``q_ref`` (N+1, 3), poses ``q`` (N+1, 3)
     and applied wheel speeds ``u`` (N, 2).
 
@@ -36,10 +35,8 @@ def tracking_metrics(q_ref: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
         starts = range(0, sq.shape[0], period_steps)
         per_mse = [float(sq[s:s + period_steps].mean()) for s in starts]
         per_rmse = [float(d2[s:s + period_steps].mean().sqrt()) for s in starts]
-        out["per_period_mse"] = per_mse
-        out["per_period_position_rmse"] = per_rmse
-        out["final_period_mse"] = per_mse[-1]
-        out["final_period_position_rmse"] = per_rmse[-1]
+        out.update(per_period_mse=per_mse, per_period_position_rmse=per_rmse, final_period_mse=per_mse[-1],
+                   final_period_position_rmse=per_rmse[-1])
     if not all(math.isfinite(x) for v in out.values() for x in (v if isinstance(v, list) else [v])):
         out["finite"] = False
     return out

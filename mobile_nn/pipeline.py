@@ -84,8 +84,7 @@ def build_member(parts: Parts, cfg: RunConfig, seed: int) -> Member:
     data = exc.generate(robot, g_exc, dtype=dtype)
     val = exc.generate(robot, g_val, n_sequences=cfg.validation_sequences, dtype=dtype)
     scaling = Scaling.from_design(exc.u_range, exc.box, robot.Ts, robot.L, q_data=data.q)
-    predictors = [parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype)
-                  for _ in range(cfg.restarts)]
+    predictors = [parts.make_predictor(scaling=scaling, generator=g_pred, dtype=dtype) for _ in range(cfg.restarts)]
     new_controller = functools.partial(parts.make_controller, scaling=scaling, generator=g_ctrl, dtype=dtype)
     controllers = [new_controller()]
     traj, cc = parts.trajectory, cfg.controller
@@ -161,13 +160,11 @@ def run_training(parts: Parts, cfg: RunConfig, out_dir: str | Path, resume: bool
         timing["restarts"] = time.perf_counter() - t
 
         # ---------------------------------------------------------------- identification
-        sp = stage("series_parallel", preds, lambda ck: train_predictor(
-            preds, data, cfg.series_parallel, parallel=False, stage="series_parallel", log=log,
-            progress=cfg.progress, checkpoint=ck))
+        sp = stage("series_parallel", preds, lambda ck: train_predictor(preds, data, cfg.series_parallel,
+                   parallel=False, stage="series_parallel", log=log, progress=cfg.progress, checkpoint=ck))
         stage1 = preds.per_member(predictor_mse(preds, data, parallel=False))
-        par = stage("parallel", preds, lambda ck: train_predictor(
-            preds, data, cfg.parallel, parallel=True, stage="parallel", log=log, progress=cfg.progress,
-            checkpoint=ck))
+        par = stage("parallel", preds, lambda ck: train_predictor(preds, data, cfg.parallel, parallel=True,
+                    stage="parallel", log=log, progress=cfg.progress, checkpoint=ck))
         for i, m in enumerate(predictor_metrics(preds, data, val)):
             per_seed[i].update(m, **{"predictor.series_parallel_mse_stage1": stage1[i]})
 
@@ -296,8 +293,7 @@ def jacobian_metrics(predictor: Predictor, robot: Unicycle, ref: Reference) -> d
     through (eq. 38-41), matches the plant's along the reference (poses and wheel speeds):
     ||J_pred - J_plant|| / ||J_plant|| (Frobenius) per step. The one-step MSE does not
     measure this, and a controller trained through a wrong sensitivity goes wrong."""
-    n = ref.n_steps
-    q = ref.q
+    n, q = ref.n_steps, ref.q
     u = body_to_wheels(torch.stack((ref.v[:n], ref.omega[:n]), -1), robot.L).to(q.dtype)
     with torch.no_grad():
         _, (q_in, *state) = predictor.record_states(u, q)
@@ -317,8 +313,7 @@ def evaluate_controllers(ctrls: Members, preds: Members, robot: Unicycle, ms: li
     """Each trained controller's closed loop from its q(0), its predictor beside it; adds
     ``controller.*`` and ``tracking.*`` to ``per_seed`` (``status`` diverged when a rollout
     is not finite) and returns the rollouts."""
-    stacked = ctrls.stacked
-    ref = ms[0].ref
+    stacked, ref = ctrls.stacked, ms[0].ref
     def run(c, p, q_ref, q0):
         ro = rollout(c, robot, q_ref, q0, ref.n_steps, predictor=p)
         return ro.q, ro.u, ro.u_prev, ro.q_m
@@ -392,11 +387,10 @@ def figures(out, logger, robot, data, val, predictor, sp_history, par_history, c
         "fig05_excitation": plotting.excitation_figure(u0.numpy(), Ts, L),
         "fig06_predictor_series_parallel": plotting.predictor_figure(
             q0.numpy(), sp_pred.numpy(), Ts, "Fig. 6: predictor (series-parallel) vs robot"),
-        "fig07_mse": plotting.mse_figure({"series-parallel": sp_history, "parallel": par_history,
-                                          "controller (tracking)": ctrl_history},
-                                         {"series-parallel": PAPER["predictor.series_parallel_mse"],
-                                          "parallel": PAPER["predictor.parallel_mse"],
-                                          "controller (tracking)": PAPER["controller.train_mse"]}),
+        "fig07_mse": plotting.mse_figure(
+            {"series-parallel": sp_history, "parallel": par_history, "controller (tracking)": ctrl_history},
+            {"series-parallel": PAPER["predictor.series_parallel_mse"], "parallel": PAPER["predictor.parallel_mse"],
+             "controller (tracking)": PAPER["controller.train_mse"]}),
         "fig08_predictor_parallel": plotting.predictor_figure(
             q0.numpy(), par_pred.numpy(), Ts, "Fig. 8: predictor (parallel, free run) vs robot"),
         "fig08_predictor_parallel_heldout": plotting.predictor_figure(

@@ -423,15 +423,13 @@ def export_pt2(policy: Policy, path: str | Path, dtype: torch.dtype | None = Non
         The files written (after checking that they load and agree with PyTorch)."""
     def build(module, args, _ins, _outs, md):
         buf = io.BytesIO()
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # torch's own FutureWarnings from inside export/save
+        with torch.no_grad(), warnings.catch_warnings(action="ignore"):  # torch's own FutureWarnings from export/save
             ep = torch.export.export(module, args, dynamic_shapes=_dynamic_batch(args))
             torch.export.save(ep, buf, extra_files={"mobile_nn.json": json.dumps(md, indent=1)})
         return buf.getvalue()
 
     def load(blobs):  # the bytes that will be written
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings(action="ignore"):
             loaded = dict(zip(("forward", "predict"), [torch.export.load(io.BytesIO(b)).module() for b in blobs]))
 
         def run(method, args):
@@ -475,8 +473,7 @@ def export_onnx(policy: Policy, path: str | Path, dtype: torch.dtype | None = No
     translations = _onnx_translations()
 
     def build(module, args, ins, outs, md):
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with torch.no_grad(), warnings.catch_warnings(action="ignore"):
             model = torch.onnx.export(module, args, dynamo=True, opset_version=opset, input_names=ins,
                                       output_names=outs, dynamic_shapes=_dynamic_batch(args),
                                       custom_translation_table=translations, verbose=False).model_proto

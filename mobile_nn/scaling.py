@@ -50,5 +50,4 @@ class Scaling:
         return cls(0.5 * (lo + hi), 0.5 * (hi - lo), qc, qs, ds)
 
     def as_dict(self) -> dict:
-        d = asdict(self)
-        return {k: (list(v) if isinstance(v, (list, tuple)) else float(v)) for k, v in d.items()}
+        return {k: (list(v) if isinstance(v, (list, tuple)) else float(v)) for k, v in asdict(self).items()}

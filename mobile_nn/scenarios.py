@@ -164,8 +164,7 @@ class Actuation:
         return q + torch.randn(q.shape, generator=self.gen, dtype=q.dtype) * self.noise_std
 
     def apply(self, k: int, u_cmd: torch.Tensor) -> torch.Tensor:
-        sc = self.sc
-        u = u_cmd
+        sc, u = self.sc, u_cmd
         if sc.v_max is not None:
             u = u.clamp(-sc.v_max, sc.v_max)
         d = sc.disturbance

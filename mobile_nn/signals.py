@@ -130,9 +130,8 @@ class HybridPRBS:
             blo, bhi = (torch.tensor(list(b), dtype=dtype) for b in self.box)
         while got < want:
             if trials >= self.max_trials:
-                raise ConfigError(
-                    f"excitation: only {got} of {want} PRBS realisations stayed inside the box "
-                    f"after {trials} trials; widen excitation.box or narrow excitation.level_range")
+                raise ConfigError(f"excitation: only {got} of {want} PRBS realisations stayed inside the box "
+                                  f"after {trials} trials; widen excitation.box or narrow excitation.level_range")
             m = int(self.batch) if self.box is not None else want - got
             # (2, m, n) viewed as (m, n, 2): a plain copy instead of interleaving the wheels
             u = torch.stack([prbs(gen, m, n, lo, hi, self.hold, self.small_amplitude,

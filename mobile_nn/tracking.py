@@ -31,8 +31,7 @@ class TrackingController(abc.ABC):
 
     def reset(self, q0: torch.Tensor, ref: Reference) -> None:
         """Start a new run from pose ``q0`` along ``ref``."""
-        self.compute_time_s = 0.0
-        self.failures = 0
+        self.compute_time_s, self.failures = 0.0, 0
 
     @abc.abstractmethod
     def act(self, k: int, q: torch.Tensor, ref: Reference) -> torch.Tensor:

@@ -213,8 +213,7 @@ class Sinusoid(Trajectory):
     positive: ClassVar = ("amplitude", "speed")
 
     def position(self, t):
-        return (self.start[0] + self.speed * t,
-                self.start[1] + self.amplitude * np.sin(2.0 * math.pi * t / self.period))
+        return self.start[0] + self.speed * t, self.start[1] + self.amplitude * np.sin(2.0 * math.pi * t / self.period)
 
 
 @register("line")
@@ -318,8 +317,7 @@ class Waypoints(Trajectory):
             out.append((t2 - tt) / (t2 - t1) * b1 + (tt - t1) / (t2 - t1) * b2)
         out.append(p[-1:])
         xy = np.vstack(out)
-        s = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))))
-        return s, xy
+        return np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T)))), xy
 
     def position(self, t):
         s = self.speed * np.asarray(t, dtype=np.float64)
@@ -412,9 +410,8 @@ class Mixed(Trajectory):
         refs = [m.reference(int(self.steps), Ts, dtype=dtype) for m in mem]
         q0 = [torch.tensor(mem[0].start_pose(), dtype=dtype)] + [
             r.q[0] + torch.as_tensor(rng.normal(0, 1, 3) * np.asarray(self.start_noise), dtype=dtype) for r in refs[1:]]
-        ref = Reference(t=refs[0].t, q_ext=torch.stack([r.q_ext for r in refs]),
-                        v=torch.stack([r.v for r in refs]), omega=torch.stack([r.omega for r in refs]),
-                        Ts=Ts, period_steps=int(self.steps))
+        ref = Reference(t=refs[0].t, q_ext=torch.stack([r.q_ext for r in refs]), v=torch.stack([r.v for r in refs]),
+                        omega=torch.stack([r.omega for r in refs]), Ts=Ts, period_steps=int(self.steps))
         return ref, torch.stack(q0), refs[0]
 
     def position(self, t):

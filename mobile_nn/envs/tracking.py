@@ -216,8 +216,7 @@ class _Tracking:
             return u, q_next, self.shared.measure(q_next)
         u = torch.cat([a.apply(int(k[i]), u_cmd[i:i + 1]) for i, a in enumerate(acts)])
         q_next = self.true_plant.step(q, u)
-        q_meas = torch.cat([a.measure(q_next[i:i + 1]) for i, a in enumerate(acts)])
-        return u, q_next, q_meas
+        return u, q_next, torch.cat([a.measure(q_next[i:i + 1]) for i, a in enumerate(acts)])
 
     def observation(self, q_meas: torch.Tensor, k: torch.Tensor) -> np.ndarray:
         ref = self.ref
@@ -402,8 +401,7 @@ class UnicycleTrackingVecEnv(_CoreView, VectorEnv):
         self._setup(num_envs, render_mode, normalize_actions, trajectory, scenario, Ts, L, periods, v_max,
                     start_noise, max_episode_steps=max_episode_steps)
         self.num_envs = num_envs
-        self.single_observation_space = self._core.observation_space
-        self.single_action_space = self._core.action_space
+        self.single_observation_space, self.single_action_space = self._core.observation_space, self._core.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._rngs: list[np.random.Generator] | None = None

@@ -91,8 +91,7 @@ class Predictor(nn.Module, abc.ABC):
             states.append(state)
             q_in, state = self.step(u[..., k, :], q_in, state)
             preds.append(q_in)
-        stacked = [torch.stack(ins, dim=-2)] + [torch.stack(s, dim=-2) for s in zip(*states)]
-        return torch.stack(preds, dim=-2), stacked
+        return torch.stack(preds, dim=-2), [torch.stack(ins, dim=-2)] + [torch.stack(s, dim=-2) for s in zip(*states)]
 
 
 class Controller(nn.Module, abc.ABC):

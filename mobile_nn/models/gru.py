@@ -25,8 +25,7 @@ class GRUPredictor(Predictor):
         check_predictor_args(hidden, features, FEATURES)
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         self.scaling, self.hidden, self.features_kind, self.name = scaling, int(hidden), features, name
-        n_in = 2 + FEATURES[features]
-        self.cell = nn.GRUCell(n_in, self.hidden, dtype=dtype)
+        self.cell = nn.GRUCell(2 + FEATURES[features], self.hidden, dtype=dtype)
         self.out = nn.Linear(self.hidden, 3, dtype=dtype)
         with torch.no_grad():
             for p in self.parameters():
