@@ -113,6 +113,8 @@ ROWS = [
     ("train", "controller.v_max=nan", "controller.v_max", False),
     ("train", "controller.v_max=-1.5", "controller.v_max", False),
     ("train", "controller.model.feedforward=yes", "controller.model.feedforward", False),
+    ("train", "controller.model.bound_knee=1", "controller.model.bound_knee", False),
+    ("train", "controller.model.bound_knee=-0.1", "controller.model.bound_knee", False),
     ("train", "controller.model.feedforward=true controller.model.inputs=paper", "controller.model.feedforward", False),
     ("train", "controller.model.feedforward=true controller.model.L=0", "controller.model.L", False),
     ("train", "controller.smoothness_weight=-0.1", "controller.smoothness_weight", False),

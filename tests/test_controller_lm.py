@@ -17,6 +17,7 @@ from mobile_nn.members import Members
 from mobile_nn.metrics import tracking_metrics
 from mobile_nn.checkpoint import checkpoint_payload
 from mobile_nn.models import MLPController, from_checkpoint
+from mobile_nn.models.mlp import soft_bound
 from mobile_nn.optim import StageConfig
 from mobile_nn.pipeline import best_controllers, build_member, fit_controllers
 from mobile_nn.trajectories import Lemniscate
@@ -105,6 +106,50 @@ def test_v_max_bounds_the_commands_by_construction_and_trains_through(robot, sca
 def test_v_max_must_be_positive_and_finite(scaling, bad):
     with pytest.raises(ValueError, match="v_max"):
         MLPController(scaling, v_max=bad)
+
+
+@pytest.mark.parametrize("knee", [0.0, 0.5, 0.9])
+def test_soft_bound_passes_what_is_below_the_knee_and_never_reaches_the_bound(knee):
+    u = torch.linspace(-20, 20, 40001, dtype=F64, requires_grad=True)
+    b = soft_bound(u, 1.3, knee)
+    inside = u.abs() <= knee * 1.3
+    assert torch.equal(b[inside], u[inside])
+    assert 1.3 - 1e-9 < b.abs().max() <= 1.3  # the bound holds, and is reached
+    assert (b.diff() >= 0).all() and torch.equal(soft_bound(-u, 1.3, knee), -b)  # monotone, odd
+    (g,) = torch.autograd.grad(b.sum(), u)
+    # never steeper than 1, and at v_max itself still 1 - tanh(1)^2 = 0.42 whatever the knee: no dead zone near it
+    assert (g >= 0).all() and g.max() <= 1.0 and (g[u.abs() <= 1.3] > 0.419).all()
+    if knee == 0.0:  # the plain scaled tanh
+        torch.testing.assert_close(b, 1.3 * torch.tanh(u / 1.3), rtol=0, atol=1e-15)
+    else:
+        k = torch.tensor(knee * 1.3 + 1e-7, dtype=F64, requires_grad=True)  # just past the knee
+        (gk,) = torch.autograd.grad(soft_bound(k, 1.3, knee), k)
+        assert abs(gk.item() - 1.0) < 1e-6
+
+
+def test_the_knee_gives_a_bounded_controller_its_commands_on_a_feasible_reference(scaling):
+    z = torch.randn(256, 8, dtype=F64)
+    free = MLPController(scaling, generator=torch.Generator().manual_seed(1))(z)
+    for knee in (0.0, 0.9):
+        u = MLPController(scaling, generator=torch.Generator().manual_seed(1), v_max=1.0, bound_knee=knee)(z)
+        small = free.abs() <= 0.9
+        assert small.any() and u.abs().max() < 1.0
+        assert torch.equal(u[small], free[small]) == (knee == 0.9)  # the tanh shrinks them all
+
+
+@pytest.mark.parametrize("bad", [1.0, 1.5, -0.1, float("nan"), "soft"])
+def test_bound_knee_must_lie_in_zero_one(scaling, bad):
+    with pytest.raises(ValueError, match="controller.model.bound_knee"):
+        MLPController(scaling, v_max=1.0, bound_knee=bad)
+
+
+def test_a_checkpoint_from_before_the_knee_keeps_its_tanh(scaling):
+    ctrl = MLPController(scaling, generator=torch.Generator().manual_seed(1), v_max=1.0, bound_knee=0.0)
+    payload = checkpoint_payload(ctrl)
+    del payload["metadata"]["bound_knee"]  # as saved before the option existed
+    again, z = from_checkpoint(payload), torch.randn(64, 8, dtype=F64) * 3
+    assert again.bound_knee == 0.0 and torch.equal(again(z), ctrl(z))
+    assert from_checkpoint(checkpoint_payload(MLPController(scaling, v_max=1.0))).bound_knee == 0.9
 
 
 def _params(c):

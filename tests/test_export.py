@@ -217,10 +217,12 @@ def test_onnx_angle_wrap_agrees_far_from_zero(run_dir, tmp_path):
     assert np.abs(got - want).max() <= 1e-12
 
 
+@pytest.mark.parametrize("v_max", [None, 0.3])
 @pytest.mark.parametrize("fmt", ["pt2", "onnx"])
-def test_feedforward_controller_exports(run_dir, tmp_path, fmt):
-    """A controller with the reference chord's feedforward (controller.model.feedforward)
-    exports too; export() itself compares the files with PyTorch before writing them."""
+def test_feedforward_controller_exports(run_dir, tmp_path, fmt, v_max):
+    """A controller with the reference chord's feedforward (controller.model.feedforward),
+    and one bounded by its soft bound (controller.v_max; 0.3 m/s puts the chord on the tail),
+    export too; export() itself compares the files with PyTorch before writing them."""
     if fmt == "onnx":
         for mod in ("onnx", "onnxruntime", "onnxscript"):
             pytest.importorskip(mod)
@@ -229,10 +231,11 @@ def test_feedforward_controller_exports(run_dir, tmp_path, fmt):
     for f in ("predictor.pt", "config.yaml"):
         (d / f).write_bytes((run_dir / f).read_bytes())
     sc = Scaling.from_design((-0.4, 0.4), [[-1.0, -1.5, -4.0], [2.5, 1.5, 4.0]], 0.1, 0.306)
-    ctrl = MLPController(sc, generator=torch.Generator().manual_seed(1), feedforward=True, L=0.306, Ts=0.1)
+    ctrl = MLPController(sc, generator=torch.Generator().manual_seed(1), feedforward=True, L=0.306, Ts=0.1,
+                         v_max=v_max)
     save_checkpoint(d / "controller.pt", ctrl)
     pol = load_policy(d)
-    assert pol.controller.feedforward
+    assert pol.controller.feedforward and pol.controller.v_max == v_max
     out = export(pol, tmp_path / f"c.{fmt}", fmt=fmt, predictor=False)
     assert out == [tmp_path / f"c.{fmt}"] and out[0].stat().st_size > 0
 

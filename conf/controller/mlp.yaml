@@ -12,10 +12,11 @@ model:
   activation: bipolar
   init_scale: 0.5
   v_max: ${..v_max}
+  bound_knee: 0.9          # under v_max: commands pass unchanged up to 0.9 v_max, then a tanh tail to it (0: v_max*tanh(u/v_max))
   feedforward: false       # true: the reference chord's wheel speeds + a learned correction that is zero on it
   L: ${robot.L}
   Ts: ${robot.Ts}
-v_max: null                # actuator bound (m/s): outputs pass through v_max*tanh(u/v_max), in training too
+v_max: null                # actuator bound (m/s): outputs pass through a soft bound (model.bound_knee), in training too
 epochs: 45                 # one epoch = one rollout along the reference, then updates_per_epoch updates
 lr: 1.0
 mode: batched              # batched | per_pattern (one SGD step per control step, the paper)

@@ -14,9 +14,11 @@ __all__ = ["Controller", "Predictor", "ModifiedElman", "GRUPredictor", "NARXPred
 
 #: kind -> (class, metadata keys passed to the constructor)
 _BUILDERS = {"elman": (ModifiedElman, ("hidden", "activation", "target", "features", "name")),
-             "mlp": (MLPController, ("hidden", "inputs", "activation", "name", "v_max", "feedforward", "L", "Ts")),
+             "mlp": (MLPController, ("hidden", "inputs", "activation", "name", "v_max", "bound_knee", "feedforward",
+                              "L", "Ts")),
              "gru": (GRUPredictor, ("hidden", "features", "name")),
              "narx": (NARXPredictor, ("hidden", "features", "activation", "name"))}
+_BEFORE = {"mlp": {"bound_knee": 0.0}}  # what a key a checkpoint predates meant when it was saved
 
 
 def from_checkpoint(payload: dict, path="checkpoint"):
@@ -29,7 +31,7 @@ def from_checkpoint(payload: dict, path="checkpoint"):
     try:
         sc = Scaling(**meta["scaling"])
         dtype = next(iter(payload["state_dict"].values())).dtype
-        model = cls(sc, dtype=dtype, **{k: meta[k] for k in keys if k in meta})
+        model = cls(sc, dtype=dtype, **{**_BEFORE.get(kind, {}), **{k: meta[k] for k in keys if k in meta}})
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: metadata does not describe a buildable model ({e})") from None
     load_into(model, payload, path)

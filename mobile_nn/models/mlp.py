@@ -10,7 +10,7 @@ from ..scaling import Scaling
 from .base import Controller, get_activation, register_scaling, uniform_
 from .elman import pose_features
 
-__all__ = ["MLPController", "INPUTS", "error_features"]
+__all__ = ["MLPController", "INPUTS", "error_features", "soft_bound"]
 
 PINNED = ("V", "Vb", "W", "Wb")
 
@@ -24,6 +24,15 @@ INPUTS = {
     # Absolute quantities: the next reference pose, the current pose, the previous control.
     "paper": ("xr(k+1)", "yr(k+1)", "thetar(k+1)", "x(k)", "y(k)", "theta(k)", "VR(k-1)", "VL(k-1)"),
 }
+
+
+def soft_bound(u: torch.Tensor, v_max: float, knee: float) -> torch.Tensor:
+    """``u`` unchanged up to ``knee * v_max`` in magnitude, then a tanh tail to ``v_max``, with slope 1 at the knee.
+    A plain ``v_max tanh(u / v_max)`` (``knee=0``) shrinks every command, so a robot on a feasible reference lags
+    it, and reaching near ``v_max`` takes outputs where the gradient has gone (0.99 ``v_max`` at 2.65 ``v_max``);
+    this one passes the feasible part as it is, and at knee 0.9 gives 0.99 ``v_max`` at 1.05 ``v_max``."""
+    k, a = knee * v_max, u.abs()
+    return torch.where(a <= k, u, torch.sign(u) * (k + (v_max - k) * torch.tanh((a - k) / (v_max - k))))
 
 
 def error_features(q: torch.Tensor, q_ref1: torch.Tensor, dref: torch.Tensor, un: torch.Tensor,
@@ -55,8 +64,10 @@ class MLPController(Controller):
         activation: hidden activation (paper: bipolar sigmoid, eq. 29).
         init_scale: weights start ~ U(-init_scale, init_scale).
         generator: RNG for the initial weights.
-        v_max: actuator bound (m/s): each wheel speed passes through v_max tanh(. / v_max),
-            so it holds by construction and training runs through it; None: unbounded.
+        v_max: actuator bound (m/s): each wheel speed passes through :func:`soft_bound`, so it holds by
+            construction and training runs through it; None: unbounded.
+        bound_knee: the fraction of ``v_max`` below which commands pass unchanged, in [0, 1); 0 is
+            v_max tanh(. / v_max), which checkpoints saved before this option rebuild with.
         feedforward: ``error`` inputs only: the output is the reference chord's own wheel speeds plus a feedback
             correction that vanishes on the reference (see :meth:`forward`), so a controller trained on the
             lemniscate tracks other curves; False: the paper's MLP, which learns that feedforward too.
@@ -66,9 +77,12 @@ class MLPController(Controller):
                  activation: str = "bipolar", init_scale: float = 0.5,
                  generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
                  name: str = "mlp", v_max: float | None = None, feedforward: bool = False,
-                 L: float | None = None, Ts: float | None = None):
+                 L: float | None = None, Ts: float | None = None, bound_knee: float = 0.9):
         super().__init__()
         self.v_max = number("controller.model.v_max", v_max, 0, strict=True, none=True)
+        if not number("controller.model.bound_knee", bound_knee, 0) < 1:
+            raise ValueError(f"controller.model.bound_knee must be below 1, got {bound_knee!r}")
+        self.bound_knee = float(bound_knee)
         if not isinstance(feedforward, bool):
             raise ValueError(f"controller.model.feedforward must be true or false, got {feedforward!r}")
         if feedforward and inputs != "error":
@@ -118,7 +132,7 @@ class MLPController(Controller):
             correction = self._net(z) - self._net(on, pinned)
             u_chord = body_to_wheels(cat_features((chord, z[..., 5:6] * ds[2])) / self.Ts, self.L)
             u = u_chord + self.u_scale * correction
-        return u if self.v_max is None else self.v_max * torch.tanh(u / self.v_max)
+        return u if self.v_max is None else soft_bound(u, self.v_max, self.bound_knee)
 
     def _net(self, z: torch.Tensor, weights: tuple = ()) -> torch.Tensor:
         V, Vb, W, Wb = weights or (self.V, self.Vb, self.W, self.Wb)
@@ -134,4 +148,4 @@ class MLPController(Controller):
     def metadata(self):
         return {"kind": "mlp", "name": self.name, "hidden": self.hidden, "n_inputs": self.n_inputs,
                 "inputs": self.inputs_kind, "activation": self.act_name, "v_max": self.v_max,
-                "feedforward": self.feedforward, "L": self.L, "Ts": self.Ts, "scaling": self.scaling.as_dict()}
+                "bound_knee": self.bound_knee, "feedforward": self.feedforward, "L": self.L, "Ts": self.Ts, "scaling": self.scaling.as_dict()}
