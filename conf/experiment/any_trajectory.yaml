@@ -13,10 +13,11 @@
 # kept: smoothness as Kanayama's without the narrow starts that cost the bound.
 # Over seeds 0-2 (scripts/compare.py): the lemniscate at 1.049e-4 (1.11x NMPC) at
 # smoothness 0.03694 (Kanayama 0.03698), the circle exact, the rounded square 1.1 mm and the
-# figure-8 0.6 mm off, 0.68 / 0.65 mm from offset starts, 1.48x NMPC under a 1.0 m/s bound,
-# and adapting online 8.1 mm under the mismatch; the docs' comparison page has the rest.
+# figure-8 0.6 mm off, 0.68 / 0.65 mm from offset starts, 1.06x NMPC under a 1.0 m/s bound
+# (1.10x over 16 seeds, through the soft bound's knee), and adapting online 8.1 mm under the
+# mismatch; the docs' comparison page has the rest.
 # controller.model.feedforward=true alone, on the default's 12 s recipe: every shape within
-# 0.4 mm too and 1.10e-4, but 1.60x NMPC under the bound.
+# 0.4 mm too and 1.10e-4, and 1.22x NMPC under the bound.
 # (experiment=many_trajectories: the paper's MLP trained on a random mix of shapes.)
 dtype: float64
 excitation:
