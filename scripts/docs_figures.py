@@ -3,7 +3,7 @@
     python scripts/docs_figures.py --run <default training run> --mixed-run <trajectory=mixed run>
 
 Without --run / --mixed-run it trains them first (default config, seed 0) under
-outputs/docs/. Every figure is an output of scripts/evaluate.py or scripts/train.py.
+outputs/docs/. Every figure is an output of scripts/evaluate.py, scripts/train.py or scripts/compare.py.
 """
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ KNOBS = {  # name -> evaluate.py overrides (on the default-trained controller, l
 }
 
 
-def sh(script, out, *args):
-    if (out / "metrics.json").is_file():
+def sh(script, out, *args, done="metrics.json"):
+    if (out / done).is_file():
         return
     cmd = [sys.executable, str(REPO / "scripts" / script), *args, f"hydra.run.dir={out}", "progress=false"]
     print(" ".join(cmd[1:]), flush=True)
@@ -63,6 +63,11 @@ def main(argv=None):
         sh("evaluate.py", ev, f"run={run}", *over)
         src = ev / "figures" / ("per_period_error.png" if name == "mismatch_adapt" else "fig09_tracking.png")
         shutil.copy(src, FIG / f"knob_{name}.png")
+    # the preset under the actuator bound, beside the baselines (seed 0 of docs/baselines.md's bound table)
+    cmp = work / "compare_saturation"
+    sh("compare.py", cmp, "seeds=[0]", "scenarios=[lemniscate_saturation]",
+       'train_overrides=["experiment=any_trajectory"]', done="comparison.json")
+    shutil.copy(cmp / "figures" / "compare_lemniscate_saturation.png", FIG / "compare_saturation_any_trajectory.png")
     print(f"figures in {FIG}")
     print(tables(work))
 
