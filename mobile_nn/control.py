@@ -240,10 +240,11 @@ def train_controller(controller: Members, predictor: Members | None, plant: Unic
     def epoch_rollout(c, p, q_ref, q0, du_ref):
         ro = rollout(c, plant, q_ref, q0, n_steps, predictor=p)
         mse = pose_sq_error(_first_robot(q_ref[..., 1:n_steps + 1, :], 2), _first_robot(ro.q[..., 1:, :], 2)).mean()
-        u1 = _first_robot(ro.u, 2)  # its change of command beyond the reference's, for select='objective'
+        if select == "mse":
+            return ro.q, ro.u_prev, ro.states, mse, mse
+        u1 = _first_robot(ro.u, 2)  # its change of command beyond the reference's
         excess = u1[1:] - u1[:-1] - _first_robot(du_ref[..., 1:n_steps, :], 2)
-        score = mse + smoothness_weight * (excess ** 2).sum(-1).mean() if select == "objective" else mse
-        return ro.q, ro.u_prev, ro.states, mse, score
+        return ro.q, ro.u_prev, ro.states, mse, mse + smoothness_weight * (excess ** 2).sum(-1).mean()
 
     def window(c, p, q_m, up, st, r_ext, d_ext, moved, n=horizon):
         """The n-step (default H) rollout of the frozen model from visited poses, the controller closing

@@ -80,9 +80,9 @@ class MLPController(Controller):
                  L: float | None = None, Ts: float | None = None, bound_knee: float = 0.9):
         super().__init__()
         self.v_max = number("controller.model.v_max", v_max, 0, strict=True, none=True)
-        if not number("controller.model.bound_knee", bound_knee, 0) < 1:
+        self.bound_knee = number("controller.model.bound_knee", bound_knee, 0)
+        if self.bound_knee >= 1:
             raise ValueError(f"controller.model.bound_knee must be below 1, got {bound_knee!r}")
-        self.bound_knee = float(bound_knee)
         if not isinstance(feedforward, bool):
             raise ValueError(f"controller.model.feedforward must be true or false, got {feedforward!r}")
         if feedforward and inputs != "error":
@@ -148,4 +148,5 @@ class MLPController(Controller):
     def metadata(self):
         return {"kind": "mlp", "name": self.name, "hidden": self.hidden, "n_inputs": self.n_inputs,
                 "inputs": self.inputs_kind, "activation": self.act_name, "v_max": self.v_max,
-                "bound_knee": self.bound_knee, "feedforward": self.feedforward, "L": self.L, "Ts": self.Ts, "scaling": self.scaling.as_dict()}
+                "bound_knee": self.bound_knee, "feedforward": self.feedforward, "L": self.L, "Ts": self.Ts,
+                "scaling": self.scaling.as_dict()}
