@@ -46,7 +46,8 @@ class Logger:
     def hparams(self, hp: dict, metrics: dict) -> None:
         """Write the HParams summaries into this writer's own directory (not a sub-run,
         which is what ``SummaryWriter.add_hparams`` would create), so sweep members line up
-        in the HParams tab."""
+        in the HParams tab. The tab reads each metric's value from the scalar of that tag,
+        which the caller logs (once) with :meth:`scalar`."""
         if self.writer is None:
             return
         from torch.utils.tensorboard.summary import hparams
@@ -56,8 +57,6 @@ class Logger:
         fw = self.writer._get_file_writer()
         for s in (exp, ssi, sei):
             fw.add_summary(s)
-        for k, v in metrics.items():
-            self.writer.add_scalar(k, v, 0)
 
     def close(self) -> None:
         if self.writer is not None:

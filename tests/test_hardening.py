@@ -118,9 +118,9 @@ def _epoch_steps(event_file: Path, stage: str) -> list[int]:
     tag = "controller/tracking_mse" if stage == "controller" else f"predictor/{stage}_mse"
     steps = [ev.step for ev in EventFileLoader(str(event_file)).Load() for v in ev.summary.value if v.tag == tag]
     if stage != "controller" and steps:
-        # metrics.json's predictor.<stage>_mse is logged under the same tag at step 0, twice, at the end
-        assert steps[-2:] == [0, 0], steps
-        steps = steps[:-2]
+        # metrics.json's predictor.<stage>_mse is logged under the same tag at step 0, once, at the end
+        assert steps[-2:] != [0, 0] and steps[-1:] == [0], steps
+        steps = steps[:-1]
     return steps
 
 

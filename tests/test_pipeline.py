@@ -148,11 +148,13 @@ def test_tensorboard_events(smoke_run):
 
     files = sorted((smoke_run / "tb").glob("events.out.tfevents.*"))
     assert files, list((smoke_run / "tb").iterdir())
-    tags, hparams, images = set(), {}, {}
+    tags, hparams, images, steps = set(), {}, {}, {}
     for f in files:
         acc = ea.EventAccumulator(str(f), size_guidance={ea.SCALARS: 0, ea.TENSORS: 0, ea.IMAGES: 1})
         acc.Reload()
         tags |= set(acc.Tags()["scalars"])
+        for t in acc.Tags()["scalars"]:
+            steps.setdefault(t, []).extend(e.step for e in acc.Scalars(t))
         hparams.update(acc.PluginTagToContent("hparams"))
         images.update({t: acc.Images(t)[-1] for t in acc.Tags()["images"]})
     # each figure is in TensorBoard as the very PNG saved beside the run
@@ -163,6 +165,8 @@ def test_tensorboard_events(smoke_run):
         assert any(t.startswith(prefix) for t in tags), (prefix, sorted(tags))
     for t in ("predictor/series_parallel_mse", "controller/tracking_mse", "tracking/mse"):
         assert t in tags
+    # each end-of-run number is one point (the HParams tab reads these very scalars)
+    assert steps["tracking/mse"] == [0] and steps["predictor/validation_parallel_mse"] == [0], steps
     assert hparams, "no hparams plugin data"
     assert any(k.endswith("experiment") for k in hparams)
     assert any(k.endswith("session_start_info") for k in hparams)
