@@ -375,24 +375,29 @@ def _online_epoch(run, plant, q_ref, q0, n, opt, frame, params, stage, ep, smoot
     def step(c, p, q, st, up, r1, r2, d, w):  # w = 0 at k = 0: the rest input is no command
         u = c(c.features(q, r1, r2, up))
         q_m, st = _predict(p, plant, u, q, st)
-        loss = model_loss(r1, q_m, frame).mean() + 0.5 * w * ((u - up - d) ** 2).sum(-1).mean()
+        loss = model_loss(r1, q_m, frame).mean()
+        if w:  # the paper's rule has no such term: no ops for it
+            loss = loss + 0.5 * w * ((u - up - d) ** 2).sum(-1).mean()
         with torch.no_grad():
             q_next = plant.step(q, u)
-            sq = _first_robot(pose_sq_error(r1, q_next), 0)
-            msq = _first_robot(pose_sq_error(r1, q_m), 0)
-        return loss, u, q_next, st, sq, msq
+        return loss, u, q_next, st, _first_robot(q_next, 1), _first_robot(q_m.detach(), 1)
+
+    def epoch_mse(c, p, r, q, q_m):  # the first robot's tracking and model MSE, every step at once
+        return pose_sq_error(r, q).mean(), pose_sq_error(r, q_m).mean()
 
     q = q0
     st = run(lambda c, p, q: () if p is None else p.initial_state(q.shape[:-1]), q0)
     u_prev = q0.new_zeros(q0.shape[:-1] + (2,))
-    sq, msq = 0.0, 0.0
+    total, firsts = 0.0, []
     for k in range(n):
-        loss, u, q, st, s1, s2 = run(lambda *a: step(*a, smoothness_weight if k else 0.0), q, st, u_prev,
+        loss, u, q, st, *first = run(lambda *a: step(*a, smoothness_weight if k else 0.0), q, st, u_prev,
                                      q_ref[..., k + 1, :], q_ref[..., k + 2, :], du_ref[..., k, :])
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
-        check_finite(loss, params, stage, ep)
         opt.step()
+        total = total + loss.detach()
         st, q, u_prev = tuple(s.detach() for s in st), q.detach(), u.detach()
-        sq, msq = sq + s1, msq + s2
-    return sq / n, msq / n
+        firsts.append(first)
+    # once an epoch: a non-finite step leaves non-finite weights, and so losses, after it
+    check_finite(total, params, stage, ep)
+    return run(epoch_mse, q_ref[..., 1:n + 1, :], *(torch.stack(x, -2) for x in zip(*firsts)))

@@ -255,20 +255,23 @@ def _per_pattern_epoch(members: Members, data, opt, parallel, params, stage, ep,
         q_hat, new_state = p.step(u, q_in, state)
         return 0.5 * (scaled_error(p, q_next, q_hat, units) ** 2).sum(-1), q_hat, new_state
 
-    sq = 0.0
+    sq, total = 0.0, 0.0
     for s in range(S):
         u, q = data.u[..., s, :, :], data.q[..., s, :, :]
         state = call(lambda p, q0: p.initial_state(q0.shape[:-1]), [members], q[..., 0, :])
-        q_in = q[..., 0, :]
+        q_in, q_hats = q[..., 0, :], []
         for k in range(T):
             if not parallel:
                 q_in = q[..., k, :]
             loss, q_hat, new_state = call(step, [members], u[..., k, :], q_in, state, q[..., k + 1, :])
             opt.zero_grad(set_to_none=True)
             loss.sum().backward()
-            check_finite(loss, params, stage, ep)
             opt.step()
-            sq = sq + pose_sq_error(q[..., k + 1, :], q_hat.detach())
+            total = total + loss.detach()
             state = tuple(x.detach() for x in new_state)
             q_in = q_hat.detach()
+            q_hats.append(q_in)
+        # once a sequence: a non-finite step leaves non-finite weights, and so losses, after it
+        check_finite(total, params, stage, ep)
+        sq = sq + pose_sq_error(q[..., 1:, :], torch.stack(q_hats, -2)).sum(-1)  # the sequence's steps at once
     return members.per_member(sq / (S * T))
