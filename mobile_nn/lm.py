@@ -59,6 +59,7 @@ class LevenbergMarquardt:
         self.damping, self.increase, self.decrease = float(damping), float(increase), float(decrease)
         self.bounds = (float(damping_min), float(damping_max))
         self.lam: torch.Tensor | None = None
+        self.reverse: bool | None = None
 
     def state_dict(self) -> dict:
         return {"lam": self.lam, "lr": self.param_groups[0]["lr"]}
@@ -87,8 +88,9 @@ class LevenbergMarquardt:
         When a sample has fewer residuals k than there are parameters, each sample's
         Jacobian rows come from reverse mode (:func:`torch.func.jacrev`, k backward rows)
         vmapped over the samples; otherwise from forward mode over the whole batch
-        (:func:`torch.func.jacfwd`, one tangent per parameter). Returns the loss per
-        member after the step."""
+        (:func:`torch.func.jacfwd`, one tangent per parameter). Either gives the residuals
+        too, so one forward pass is saved. The choice is made at the first step: an
+        optimiser serves one residual function. Returns the loss per member after the step."""
         names = [k for k, v in members.params.items() if v.requires_grad]
         if self.lam is None:
             shape = (members.n,) if members.stacked else ()
@@ -104,12 +106,14 @@ class LevenbergMarquardt:
                 return functional_call(wrapper, states, (residual, *sample), strict=False)
 
             p0 = {k: theta[k] for k in names}
-            r0 = r(p0, *a)  # (N, k)
-            f0 = 0.5 * (r0 ** 2).sum(-1).mean()
-            if r0.shape[-1] < sum(v.numel() for v in p0.values()):
-                J = vmap(jacrev(r), in_dims=(None, *[0] * len(a)))(p0, *a)  # each (N, k, *shape)
+            if self.reverse is None:  # fewer residuals a sample than parameters: reverse mode (once per problem)
+                self.reverse = r(p0, *a).shape[-1] < sum(v.numel() for v in p0.values())
+            both = lambda p, *sample: (r(p, *sample),) * 2  # noqa: E731  (the residuals come with their Jacobian)
+            if self.reverse:
+                J, r0 = vmap(jacrev(both, has_aux=True), in_dims=(None, *[0] * len(a)))(p0, *a)  # (N, k, *shape)
             else:
-                J = jacfwd(r)(p0, *a)
+                J, r0 = jacfwd(both, has_aux=True)(p0, *a)
+            f0 = 0.5 * (r0 ** 2).sum(-1).mean()  # r0: (N, k)
             r0 = r0.reshape(-1)
             Jf = torch.cat([J[k].reshape(r0.shape[0], -1) for k in names], 1)
             A = Jf.mT @ Jf

@@ -183,3 +183,29 @@ def test_is_a_stage_optimizer_factory():
     opt = make_optimizer(p, StageConfig(lr=0.7, optimizer=LevenbergMarquardt))
     assert isinstance(opt, LevenbergMarquardt) and opt.param_groups[0]["lr"] == 0.7
     assert is_residual_optimizer(opt) and not is_residual_optimizer(torch.optim.Adam(p))
+
+
+def test_forward_and_reverse_mode_take_the_same_steps():
+    """A sample with as many residuals as parameters or more gets forward mode; either mode
+    gives the same Jacobian, the residuals beside it, and so the same iterates."""
+    x, y = _data(2.0, -1.5)
+
+    def thrice(model, x, y):  # 3 residuals a sample, 2 parameters
+        d = model(x) - y
+        return torch.cat((d, d, d), -1)
+
+    runs = {}
+    for reverse in (None, True, False):
+        m = Members([Exp(1.0, 0.0)])
+        opt = LevenbergMarquardt(m.parameters())
+        opt.reverse = reverse
+        runs[reverse] = [float(opt.step(m, thrice, x, y)) for _ in range(8)]
+        if reverse is None:
+            assert opt.reverse is False  # chosen at the first step
+    assert runs[None] == runs[False]
+    assert runs[True] == pytest.approx(runs[False], rel=1e-12)
+    assert runs[False][-1] < 1e-6 * runs[False][0]
+    m = Members([Exp(1.0, 0.0)])
+    opt = LevenbergMarquardt(m.parameters())
+    opt.step(m, residual, x, y)
+    assert opt.reverse is True  # one residual a sample
