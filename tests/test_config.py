@@ -138,6 +138,7 @@ def test_paper_experiment():
         assert node._target_ == "torch.optim.SGD" and node._partial_ is True
     assert sp.mode == par.mode == "per_pattern"
     assert cfg.controller.epochs == 5329
+    assert cfg.controller.train_robots == 1
     assert cfg.controller.lr == pytest.approx(0.1)
     assert cfg.excitation.n_sequences == 1
     assert cfg.predictor.context_gain_max is None
