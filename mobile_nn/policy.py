@@ -356,8 +356,7 @@ def export_metadata(policy: Policy, graph: ControllerGraph, fmt: str) -> dict[st
           "controller_inputs_meaning": {"pose": "(B,3) measured x, y, theta at sample k",
                                         "q_ref1": "(B,3) reference pose at k+1", "q_ref2": "(B,3) at k+2",
                                         "u_prev": "(B,2) last command VR, VL (zeros at k=0)",
-                                        "u": "(B,2) wheel speeds VR, VL in m/s"},
-          "trajectory": trajectory}
+                                        "u": "(B,2) wheel speeds VR, VL in m/s"}, "trajectory": trajectory}
     if graph.predictor is not None:
         md.update(predictor=graph.predictor.metadata(), predictor_inputs=list(PREDICTOR_INPUT_NAMES),
                   predictor_outputs=list(PREDICTOR_OUTPUT_NAMES))

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from mobile_nn.models import MLPController, ModifiedElman
+from mobile_nn.models import GRUPredictor, MLPController, ModifiedElman, NARXPredictor
 from mobile_nn.models.mlp import INPUTS
 
 F64 = torch.float64
@@ -124,6 +124,9 @@ def test_record_states_is_the_step_loop_for_any_leading_shape(scaling, S, parall
     n = int(torch.tensor(S).prod()) if S else 1
     u, q = _sequence(S=n, T=20)
     u, q = u.reshape(S + (20, 2)), q.reshape(S + (21, 3))
+    # teacher-forced, the input product is computed for all steps at once: the same sums
+    # in another kernel, so equal to rounding, not to the bit
+    same = torch.equal if parallel else (lambda a, b: torch.allclose(a, b, rtol=0, atol=1e-12))
     with torch.no_grad():
         pred, (q_in, hco, h) = p.record_states(u, None if parallel else q, q0=q[..., 0, :], parallel=parallel)
         assert pred.shape == q_in.shape == S + (20, 3) and hco.shape == h.shape == S + (20, 6)
@@ -131,10 +134,30 @@ def test_record_states_is_the_step_loop_for_any_leading_shape(scaling, S, parall
         for k in range(20):
             if not parallel:
                 qk = q[..., k, :]
-            assert torch.equal(q_in[..., k, :], qk)
-            assert torch.equal(hco[..., k, :], state[0]) and torch.equal(h[..., k, :], state[1])
+            assert same(q_in[..., k, :], qk)
+            assert same(hco[..., k, :], state[0]) and same(h[..., k, :], state[1])
             qk, state = p.step(u[..., k, :], qk, state)
-            assert torch.equal(pred[..., k, :], qk)
+            assert same(pred[..., k, :], qk)
+
+
+@pytest.mark.parametrize("kind", ["elman", "gru", "narx"])
+def test_a_teacher_forced_record_is_the_step_loop_fed_its_drive(scaling, kind):
+    # record_states hoists drive() out of the loop: the record is the loop that feeds each
+    # step its slice, a step's own drive changes nothing, and a model without one records the plain loop
+    p = {"elman": lambda: ModifiedElman(scaling, generator=_gen(2)), "gru": lambda: GRUPredictor(scaling),
+         "narx": lambda: NARXPredictor(scaling)}[kind]()
+    u, q = _sequence(S=3, T=12)
+    with torch.no_grad():
+        drive = p.drive(u, q[:, :12])
+        assert (drive is None) == (kind != "elman")
+        pred, _ = p.record_states(u, q)
+        state = p.initial_state((3,))
+        for k in range(12):
+            if drive is not None:
+                assert torch.equal(p.step(u[:, k], q[:, k], state, p.drive(u[:, k], q[:, k]))[0],
+                                   p.step(u[:, k], q[:, k], state)[0])
+            out, state = p.step(u[:, k], q[:, k], state, *(() if drive is None else (drive[:, k],)))
+            assert torch.equal(pred[:, k], out)
 
 
 def test_record_states_leaves_autograd_to_the_caller(scaling):
