@@ -4,7 +4,9 @@
 
 Every number comes from a run of scripts/train.py or scripts/evaluate.py (subprocesses,
 default configs), whose run dirs are kept under --out; results go to targets.json and
-targets.md there.
+targets.md there. A run dir that already holds a metrics.json is reused, and says so: its
+numbers (timings included) are those of the run that wrote it, so pass a new --out to
+measure again.
 """
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ REPO = Path(__file__).resolve().parent.parent
 
 def _run(script: str, out: Path, *overrides: str) -> dict:
     if (out / "metrics.json").is_file():  # reuse a finished run
+        when = time.strftime("%Y-%m-%d %H:%M", time.localtime((out / "metrics.json").stat().st_mtime))
+        print(f"  {script} {' '.join(overrides)}  (reused: {out}, finished {when})", flush=True)
         return json.loads((out / "metrics.json").read_text())
     cmd = [sys.executable, str(REPO / "scripts" / script), *overrides, f"hydra.run.dir={out}", "progress=false"]
     t = time.perf_counter()

@@ -186,3 +186,16 @@ def test_entry_points_restart_once_with_the_malloc_settings():
         lines = subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**env, **extra}, capture_output=True,
                                text=True, timeout=60, check=True).stdout.splitlines()
         assert len(lines) == 2 and lines[1].split()[1:1 + len(_console.MALLOC_ENV)] != list(_console.MALLOC_ENV.values())
+
+
+def test_check_targets_says_when_it_reuses_a_finished_run(tmp_path, capsys):
+    # a reused run's timings are the old run's: the script must say so, not pass them off as new
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("check_targets", REPO / "scripts" / "check_targets.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    (tmp_path / "metrics.json").write_text('{"tracking.mse": 0.001, "timing_s.total": 12.0}')
+    assert mod._run("train.py", tmp_path, "seed=0")["timing_s.total"] == 12.0
+    line = capsys.readouterr().out
+    assert "reused" in line and str(tmp_path) in line
