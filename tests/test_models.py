@@ -141,20 +141,20 @@ def test_record_states_is_the_step_loop_for_any_leading_shape(scaling, S, parall
 
 
 @pytest.mark.parametrize("kind", ["elman", "gru", "narx"])
-def test_a_teacher_forced_record_is_the_step_loop_fed_its_drive(scaling, kind):
-    # record_states hoists drive() out of the loop: the record is the loop that feeds each
+def test_a_teacher_forced_record_is_the_step_loop_fed_its_input_drive(scaling, kind):
+    # record_states hoists input_drive() out of the loop: the record is the loop that feeds each
     # step its slice, a step's own drive changes nothing, and a model without one records the plain loop
     p = {"elman": lambda: ModifiedElman(scaling, generator=_gen(2)), "gru": lambda: GRUPredictor(scaling),
          "narx": lambda: NARXPredictor(scaling)}[kind]()
     u, q = _sequence(S=3, T=12)
     with torch.no_grad():
-        drive = p.drive(u, q[:, :12])
+        drive = p.input_drive(u, q[:, :12])
         assert (drive is None) == (kind != "elman")
         pred, _ = p.record_states(u, q)
         state = p.initial_state((3,))
         for k in range(12):
             if drive is not None:
-                assert torch.equal(p.step(u[:, k], q[:, k], state, p.drive(u[:, k], q[:, k]))[0],
+                assert torch.equal(p.step(u[:, k], q[:, k], state, p.input_drive(u[:, k], q[:, k]))[0],
                                    p.step(u[:, k], q[:, k], state)[0])
             out, state = p.step(u[:, k], q[:, k], state, *(() if drive is None else (drive[:, k],)))
             assert torch.equal(pred[:, k], out)

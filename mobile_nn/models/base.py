@@ -62,15 +62,15 @@ class Predictor(nn.Module, abc.ABC):
 
     @abc.abstractmethod
     def step(self, u: torch.Tensor, q_in: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
-        """One prediction: wheel speeds (..., 2), pose (..., 3), state[, drive] -> (q_m(k+1), state)."""
+        """One prediction: wheel speeds (..., 2), pose (..., 3), state[, input_drive] -> (q_m(k+1), state)."""
 
     def metadata(self) -> dict[str, Any]:
         """Plain-type description saved beside the weights (and checked on load)."""
         return {}
 
-    def drive(self, u: torch.Tensor, q_in: torch.Tensor) -> torch.Tensor | None:
+    def input_drive(self, u: torch.Tensor, q_in: torch.Tensor) -> torch.Tensor | None:
         """The part of :meth:`step` that needs no state, for many steps at once; a step is given its slice as
-        ``drive`` (None, the default: there is no such part, and :meth:`step` is given nothing)."""
+        ``input_drive`` (None, the default: there is no such part, and :meth:`step` is given nothing)."""
         return None
 
     def record_states(self, u: torch.Tensor, q: torch.Tensor | None, q0: torch.Tensor | None = None,
@@ -86,7 +86,7 @@ class Predictor(nn.Module, abc.ABC):
             predictions (..., T, 3), and the per-step (pose input, state-before-step) stacked
             over time as ``[q_in (..., T, 3), *state tensors (..., T, ...)]``."""
         T = u.shape[-2]
-        drive = None if parallel else self.drive(u, q[..., :T, :])  # teacher-forced: fewer ops a step
+        drive = None if parallel else self.input_drive(u, q[..., :T, :])  # teacher-forced: fewer ops a step
         state = self.initial_state(u.shape[:-2])
         q_in = q0 if parallel else q[..., 0, :]
         preds, ins, states = [], [], []

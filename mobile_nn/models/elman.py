@@ -105,13 +105,13 @@ class ModifiedElman(Predictor):
             return q_in + self.d_scale * O
         return self.q_centre + self.q_scale * O
 
-    def drive(self, u, q_in):
+    def input_drive(self, u, q_in):
         return linear(self.inputs(u, q_in), self.VH)
 
-    def step(self, u, q_in, state: State, drive=None):
+    def step(self, u, q_in, state: State, input_drive=None):
         hco_prev, h_prev = state
         hco = self.alpha * hco_prev + self.beta * h_prev
-        net = (self.drive(u, q_in) if drive is None else drive) + linear(hco, self.VC) - self.Vb
+        net = (self.input_drive(u, q_in) if input_drive is None else input_drive) + linear(hco, self.VC) - self.Vb
         h = self.act(net)
         O = linear(h, self.W) - self.Wb
         return self.decode(O, q_in), (hco, h)
